@@ -1,0 +1,33 @@
+# trajgen: `make serve` runs the service, `make test` runs the whole suite.
+# Every target installs into .venv on first use (python3 and make are all a fresh machine needs).
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: install serve test bench lut clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+serve: $(STAMP)
+	$(VENV)/bin/trajgen serve
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+bench: $(STAMP)
+	$(PY) bench/bench_solver.py
+
+# The paper's full look-up table (about 4.0 M goals); resumable, progress on stderr.
+lut: $(STAMP)
+	$(VENV)/bin/trajgen lut -o data/lut-paper.npz
+
+clean:
+	rm -rf $(VENV) .pytest_cache build dist service/*.egg-info

@@ -1,0 +1,435 @@
+"""The exact cubic-spiral solver: batched damped Newton on (kappa1, kappa2, arc_length).
+
+For a goal (x, y, theta, kappa0, kappa_f) the boundary curvatures are fixed (kappa0 = goal kappa0,
+kappa3 = kappa_f) and the three unknowns z = (kappa1, kappa2, sf) solve endpoint(params) = goal pose
+(Kelly & Nagy). The 3x3 Jacobian comes from `jax.jacfwd` of the quadrature (tests compare it with
+finite differences); each Newton step is damped by a backtracking line search on |r|^2 that also
+keeps sf inside (0, 4 d].
+
+Inside jit failure is a value (`Status`), never an exception. `solve` is the host-level driver: it
+pads batches to a few fixed sizes (no recompiles), runs a short first pass, continues only the goals
+still iterating, and retries the failed ones from fallback initial guesses.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from trajgen.core import spiral
+from trajgen.errors import InvalidRequest
+from trajgen.limits import (
+    DEFAULT_VEHICLE,
+    GOAL_COLUMNS,
+    MIN_GOAL_COLUMNS,
+    SOLVER_MAX_ITERATIONS,
+    SOLVER_TOLERANCE,
+    VehicleProfile,
+)
+
+Array = jax.Array
+
+
+class Status(enum.IntEnum):
+    """Per-goal outcome of the solver (diffrax-style: failure is a value)."""
+
+    CONVERGED = 0  # max |endpoint residual| <= tolerance with 0 < sf <= 4 d
+    MAX_ITERATIONS = 1  # still improving when the iteration budget ran out
+    STALLED = 2  # no step length along the Newton direction reduced the residual
+    SINGULAR = 3  # the 3x3 Jacobian was (numerically) singular
+    NOT_FINITE = 4  # the iterate or residual became NaN/inf
+    BAD_LENGTH = 5  # the solution needs sf <= 0 or sf > MAX_LENGTH_RATIO * d (a loop)
+
+
+_RUNNING = -1
+# Step lengths tried along the Newton direction, largest first (evaluated together, vectorised),
+# times a per-goal step scale: when none of them reduces the residual the scale drops by
+# STEP_SHRINK and the next iteration tries shorter steps; after a success it grows back towards 1.
+# A goal whose scale falls below MIN_STEP_SCALE has stalled.
+LINE_SEARCH_STEPS = (1.0, 0.5, 0.25, 0.1)
+STEP_SHRINK = 0.05
+MIN_STEP_SCALE = 1e-5
+# Armijo constant on |r|^2 (its directional derivative along the Newton step is -2 |r|^2).
+ARMIJO = 1e-4
+# A spiral longer than this many times the straight distance is a loop, not an answer.
+MAX_LENGTH_RATIO = 4.0
+# Iterate until the residual is this far below the tolerance (Newton converges quadratically, so
+# this costs about one step and leaves the reported residual well clear of the tolerance).
+STOP_FACTOR = 1e-3
+# Iteration budgets of successive passes (the last one gets whatever is left of max_iterations);
+# after each pass only the goals still improving continue, on a compacted batch.
+PASS_ITERATIONS = (8, 8, 16)
+# Batches are padded to one of these sizes so that `solve` compiles a handful of shapes only.
+BATCH_SIZES = (64, 256, 1024, 4096, 16384)
+
+
+class SolveResult(NamedTuple):
+    """What `solve` returns, numpy arrays for n goals.
+
+    Attributes:
+      params: `(n, 5)` (kappa0, kappa1, kappa2, kappa3, arc_length); meaningful where converged.
+      residual: `(n,)` max |endpoint - goal| over (x, y, theta), metres / radians.
+      status: `(n,)` int8 `Status` values.
+      iterations: `(n,)` Newton iterations used, over all attempts.
+      converged: `(n,)` bool, status == CONVERGED.
+      feasible: `(n,)` bool, converged and max |kappa| within the vehicle's limit.
+    """
+
+    params: np.ndarray
+    residual: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    feasible: np.ndarray
+
+
+def as_goal_array(goals: object, *, dtype: type = np.float64) -> np.ndarray:
+    """Validate goals and pad them to 5 columns.
+
+    Args:
+      goals: array-like `(n, 3..5)` rows (x, y, theta[, kappa0[, kappa_f]]), or one row `(3..5,)`.
+    Returns:
+      `(n, 5)` array of `dtype`; missing curvatures are 0.
+    Raises:
+      InvalidRequest: wrong shape, or a value that is not a finite number (names row and column).
+    """
+    try:
+        arr = np.asarray(goals, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidRequest(f"goals must be numbers: {exc}", field="goals") from exc
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or not MIN_GOAL_COLUMNS <= arr.shape[1] <= len(GOAL_COLUMNS):
+        raise InvalidRequest(
+            f"goals must have shape (n, 3..5) with columns {','.join(GOAL_COLUMNS)}; "
+            f"got {arr.shape}", field="goals")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise InvalidRequest(
+            f"goals[{row}].{GOAL_COLUMNS[col]} is {arr[row, col]}; every value must be finite",
+            field=f"goals[{row}].{GOAL_COLUMNS[col]}")
+    out = np.zeros((arr.shape[0], len(GOAL_COLUMNS)), dtype=dtype)
+    out[:, : arr.shape[1]] = arr
+    return out
+
+
+def straight_distance(goal: Array) -> Array:
+    """`goal: (5,)` -> `()` distance d from the origin to the goal position."""
+    return jnp.hypot(goal[0], goal[1])
+
+
+def _quadratic_curvature_guess(goal: Array, sf: Array) -> Array:
+    """z = (kappa1, kappa2, sf) of the quadratic kappa(s) = k0 + B s + C s^2 meeting k0, kf, theta.
+
+    B = 6 theta / sf^2 - (4 k0 + 2 kf) / sf and C = 3 (k0 + kf) / sf^2 - 6 theta / sf^3.
+    """
+    theta, k0, kf = goal[2], goal[3], goal[4]
+    b = 6 * theta / sf**2 - (4 * k0 + 2 * kf) / sf
+    c = 3 * (k0 + kf) / sf**2 - 6 * theta / sf**3
+    s1, s2 = sf / 3, 2 * sf / 3
+    return jnp.stack([k0 + b * s1 + c * s1**2, k0 + b * s2 + c * s2**2, sf])
+
+
+def guess_length(goal: Array) -> Array:
+    """`goal: (5,)` -> `()` sf0 = d (dtheta^2 / 5 + 1) + 2 |dtheta| / 5 (start heading is 0)."""
+    theta = goal[2]
+    return straight_distance(goal) * (theta**2 / 5 + 1) + 2 * jnp.abs(theta) / 5
+
+
+def initial_guess(goal: Array) -> Array:
+    """The first start: sf0 with the quadratic curvature that meets kappa0, kappa_f and theta.
+
+    Checked on the paper's grid (every kappa0 = 0 goal converges from it); published versions of
+    this guess carry sign errors. `goal: (5,)` -> `(3,)` z = (kappa1, kappa2, sf).
+    """
+    return _quadratic_curvature_guess(goal, guess_length(goal))
+
+
+def _straight_guess(length_ratio: float):
+    def guess(goal: Array) -> Array:
+        zero = jnp.zeros_like(goal[0])
+        return jnp.stack([zero, zero, length_ratio * straight_distance(goal)])
+
+    guess.__name__ = f"straight_guess_{length_ratio:g}"
+    guess.__doc__ = f"Fallback start: kappa1 = kappa2 = 0, sf = {length_ratio:g} d. `(5,)` -> `(3,)`."
+    return guess
+
+
+def _stretched_guess(factor: float):
+    def guess(goal: Array) -> Array:
+        return _quadratic_curvature_guess(goal, factor * guess_length(goal))
+
+    guess.__name__ = f"stretched_guess_{factor:g}"
+    guess.__doc__ = f"Fallback start: the quadratic-curvature guess with {factor:g} x sf0 (for loops)."
+    return guess
+
+
+# Tried in order on the goals that are not converged yet (each later start costs only the goals that
+# are left). The first two are DESIGN.md's guess and its straight-line fallback; sharp goals whose
+# start curvature points away from the goal need long, looping spirals (sf about 3 d), which the
+# stretched and long straight starts find.
+GUESSES = (
+    initial_guess,
+    _straight_guess(1.1),
+    *(_stretched_guess(f) for f in (1.6, 2.4)),
+    *(_straight_guess(r) for r in (2.0, 3.0)),
+)
+
+
+def params_from(goal: Array, z: Array) -> Array:
+    """`goal: (5,)`, `z: (3,)` -> `(5,)` params (goal kappa0, kappa1, kappa2, goal kappa_f, sf)."""
+    return jnp.stack([goal[3], z[0], z[1], goal[4], z[2]])
+
+
+def endpoint_residual(goal: Array, z: Array) -> Array:
+    """`(3,)` endpoint pose minus the goal pose (x, y, theta)."""
+    return spiral.endpoint(params_from(goal, z)) - goal[:3]
+
+
+def solve_3x3(a: Array, b: Array) -> tuple[Array, Array]:
+    """Solve a x = b by the adjugate (faster than LAPACK for one 3x3 under vmap).
+
+    Args:
+      a: `(3, 3)`; b: `(3,)`.
+    Returns:
+      x `(3,)` and ok `()`: False when a is singular relative to its scale.
+    """
+    cof = jnp.stack([
+        jnp.cross(a[1], a[2]),
+        jnp.cross(a[2], a[0]),
+        jnp.cross(a[0], a[1]),
+    ])  # rows of the cofactor matrix; a @ cof.T = det * I
+    det = a[0] @ cof[0]
+    scale = jnp.prod(jnp.linalg.norm(a, axis=1))
+    ok = jnp.abs(det) > 1e-13 * scale
+    x = (cof.T @ b) / jnp.where(ok, det, 1.0)
+    return x, ok
+
+
+class _NewtonState(NamedTuple):
+    z: Array  # (3,)
+    residual: Array  # (3,)
+    step_scale: Array  # () line-search scale in (0, 1]
+    status: Array  # () int32, _RUNNING while iterating
+    iterations: Array  # () int32
+
+
+def _length_ok(goal: Array, sf: Array) -> Array:
+    return (sf > 0) & (sf <= MAX_LENGTH_RATIO * straight_distance(goal))
+
+
+def newton_step(
+    goal: Array, z: Array, residual: Array, step_scale: Array
+) -> tuple[Array, Array, Array, Array]:
+    """One damped Newton step with a vectorised backtracking line search.
+
+    Args:
+      goal: `(5,)`; z: `(3,)` current iterate; residual: `(3,)` at z; step_scale: `()` in (0, 1].
+    Returns:
+      (z_new `(3,)`, residual_new `(3,)`, step_scale_new `()`,
+       status `()` int32: _RUNNING, or STALLED / SINGULAR).
+    """
+    jac = jax.jacfwd(lambda zz: endpoint_residual(goal, zz))(z)
+    step, ok = solve_3x3(jac, -residual)
+    alphas = step_scale * jnp.asarray(LINE_SEARCH_STEPS, dtype=z.dtype)
+    cands = z[None, :] + alphas[:, None] * step[None, :]  # (steps, 3)
+    cand_res = jax.vmap(lambda zz: endpoint_residual(goal, zz))(cands)
+    merit0 = residual @ residual
+    merit = jnp.sum(cand_res**2, axis=1)
+    accept = (
+        (merit <= (1 - 2 * ARMIJO * alphas) * merit0)
+        & _length_ok(goal, cands[:, 2])
+        & jnp.all(jnp.isfinite(cand_res), axis=1)
+    )
+    first = jnp.argmax(accept)
+    found = jnp.any(accept) & ok
+    new_scale = jnp.where(found, jnp.minimum(1.0, 4.0 * alphas[first]), step_scale * STEP_SHRINK)
+    status = jnp.where(new_scale >= MIN_STEP_SCALE, _RUNNING, Status.STALLED)
+    status = jnp.where(ok, status, Status.SINGULAR)
+    return (
+        jnp.where(found, cands[first], z),
+        jnp.where(found, cand_res[first], residual),
+        new_scale,
+        status.astype(jnp.int32),
+    )
+
+
+def newton_solve(
+    goal: Array, z0: Array, step_scale0: Array, *, max_iterations: Array, tolerance: Array
+) -> _NewtonState:
+    """Damped Newton from z0 until max |r| <= tolerance * STOP_FACTOR or max_iterations steps.
+
+    Args:
+      goal: `(5,)`; z0: `(3,)`; step_scale0: `()` line-search scale to start with (1 on a fresh start).
+      max_iterations, tolerance: `()` values (traced, so changing them does not recompile).
+    Returns:
+      `_NewtonState` with status _RUNNING (budget spent, still improving), CONVERGED, STALLED, ...
+    """
+    r0 = endpoint_residual(goal, z0)
+    stop = tolerance * STOP_FACTOR
+
+    def running(state: _NewtonState) -> Array:
+        return (state.status == _RUNNING) & (state.iterations < max_iterations)
+
+    def body(state: _NewtonState) -> _NewtonState:
+        z, r, scale, status = newton_step(goal, state.z, state.residual, state.step_scale)
+        finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(r))
+        status = jnp.where(finite, status, Status.NOT_FINITE)
+        status = jnp.where((status == _RUNNING) & (jnp.max(jnp.abs(r)) <= stop), Status.CONVERGED, status)
+        return _NewtonState(z, r, scale, status.astype(jnp.int32), state.iterations + 1)
+
+    start_ok = jnp.all(jnp.isfinite(r0)) & _length_ok(goal, z0[2])
+    status0 = jnp.where(start_ok, _RUNNING, Status.NOT_FINITE)
+    status0 = jnp.where(start_ok & (jnp.max(jnp.abs(r0)) <= stop), Status.CONVERGED, status0)
+    state = _NewtonState(z0, r0, step_scale0, status0.astype(jnp.int32), jnp.zeros((), jnp.int32))
+    return jax.lax.while_loop(running, body, state)
+
+
+def _final_status(goal: Array, state: _NewtonState, tolerance: Array, last_pass: Array) -> Array:
+    """Map the loop's end state to a `Status`: converged iff within tolerance and length bounds.
+
+    A goal that stalled (round-off) within tolerance is converged all the same; one whose budget
+    ran out is left MAX_ITERATIONS for the driver to continue, unless this is the last pass.
+    """
+    within = jnp.max(jnp.abs(state.residual)) <= tolerance
+    length_ok = _length_ok(goal, state.z[2])
+    settled = (state.status == Status.STALLED) | (state.status == Status.SINGULAR)
+    settled |= last_pass & (state.status == _RUNNING)
+    status = jnp.where(state.status == _RUNNING, Status.MAX_ITERATIONS, state.status)
+    status = jnp.where(within & settled, Status.CONVERGED, status)
+    return jnp.where((status == Status.CONVERGED) & ~length_ok, Status.BAD_LENGTH, status).astype(jnp.int32)
+
+
+@jax.jit
+def _solve_batch(goals: Array, z0: Array, step_scale0: Array, max_iterations: Array,
+                 tolerance: Array, last_pass: Array):
+    """Newton on a batch: goals `(b, 5)`, z0 `(b, 3)`, step_scale0 `(b,)`; the rest `()`.
+
+    Returns:
+      z `(b, 3)`, residual `(b,)` (max abs), step_scale `(b,)`, status `(b,)`, iterations `(b,)`.
+    """
+
+    def one(goal: Array, z: Array, scale: Array):
+        state = newton_solve(goal, z, scale, max_iterations=max_iterations, tolerance=tolerance)
+        status = _final_status(goal, state, tolerance, last_pass)
+        return state.z, jnp.max(jnp.abs(state.residual)), state.step_scale, status, state.iterations
+
+    return jax.vmap(one)(goals, z0, step_scale0)
+
+
+_GUESS_FNS = {g: jax.jit(jax.vmap(g)) for g in GUESSES}
+_FEASIBLE_FNS: dict[VehicleProfile, object] = {}
+
+
+def _padded_size(n: int) -> int:
+    for size in BATCH_SIZES:
+        if n <= size:
+            return size
+    return BATCH_SIZES[-1]
+
+
+def _run_padded(fn, *arrays: np.ndarray) -> list[np.ndarray]:
+    """Apply a batched jitted fn over rows in chunks padded to BATCH_SIZES (edge rows repeated)."""
+    n = arrays[0].shape[0]
+    outs: list[list[np.ndarray]] = []
+    step = BATCH_SIZES[-1]
+    for start in range(0, n, step):
+        stop = min(start + step, n)
+        size = _padded_size(stop - start)
+        chunk = [np.concatenate([a[start:stop], np.repeat(a[stop - 1:stop], size - (stop - start), 0)])
+                 for a in arrays]
+        res = fn(*chunk)
+        res = res if isinstance(res, tuple) else (res,)
+        outs.append([np.asarray(r)[: stop - start] for r in res])
+    return [np.concatenate(parts) for parts in zip(*outs)]
+
+
+def solve(
+    goals: object,
+    *,
+    tolerance: float = SOLVER_TOLERANCE,
+    max_iterations: int = SOLVER_MAX_ITERATIONS,
+    vehicle: VehicleProfile = DEFAULT_VEHICLE,
+) -> SolveResult:
+    """Solve goals exactly (float64).
+
+    Args:
+      goals: `(n, 3..5)` rows (x, y, theta[, kappa0[, kappa_f]]), metres and radians.
+      tolerance: converged means max |endpoint residual| <= tolerance (m and rad).
+      max_iterations: Newton iterations per initial guess.
+      vehicle: profile for the `feasible` flag.
+    Returns:
+      `SolveResult`; goals without a solution come back with converged = False.
+    Raises:
+      InvalidRequest: goals of the wrong shape or with non-finite values.
+    """
+    if not (tolerance > 0 and np.isfinite(tolerance)):
+        raise InvalidRequest(f"tolerance must be a positive number, got {tolerance}", field="tolerance")
+    if max_iterations < 1:
+        raise InvalidRequest(f"max_iterations must be at least 1, got {max_iterations}",
+                             field="max_iterations")
+    goal_rows = as_goal_array(goals)
+    n = goal_rows.shape[0]
+    with jax.enable_x64(True):
+        z = np.zeros((n, 3))
+        residual = np.full(n, np.inf)
+        status = np.full(n, Status.MAX_ITERATIONS, dtype=np.int32)
+        iterations = np.zeros(n, dtype=np.int32)
+        for guess in GUESSES:
+            todo = np.flatnonzero(status != Status.CONVERGED)
+            if todo.size == 0:
+                break
+            g = goal_rows[todo]
+            (z0,) = _run_padded(_GUESS_FNS[guess], g)
+            zt, rt, st, it = _newton_in_passes(g, z0, max_iterations, tolerance)
+            # Keep the best attempt per goal: a later guess only replaces a worse earlier answer.
+            better = (rt < residual[todo]) | (st == Status.CONVERGED)
+            take = todo[better]
+            z[take], residual[take], status[take] = zt[better], rt[better], st[better]
+            iterations[todo] += it
+        params = np.column_stack([goal_rows[:, 3], z[:, 0], z[:, 1], goal_rows[:, 4], z[:, 2]])
+        converged = status == Status.CONVERGED
+        feasible = converged & _feasible(params, vehicle)
+    return SolveResult(params, residual, status.astype(np.int8), iterations, converged, feasible)
+
+
+def _newton_in_passes(goals: np.ndarray, z0: np.ndarray, max_iterations: int, tolerance: float):
+    """Run Newton in passes of PASS_ITERATIONS, each continuing only the goals still iterating.
+
+    A vmapped while loop runs until its slowest goal stops, so one long pass would make every goal
+    of a batch pay for the hardest one; compacting between passes keeps the cost near the mean.
+
+    Returns:
+      z `(n, 3)`, residual `(n,)`, status `(n,)`, iterations `(n,)` numpy arrays.
+    """
+    n = goals.shape[0]
+    z, scale = z0.copy(), np.ones(n)
+    residual = np.full(n, np.inf)
+    status = np.full(n, Status.MAX_ITERATIONS, dtype=np.int32)
+    iterations = np.zeros(n, dtype=np.int32)
+    active = np.arange(n)
+    budgets = iter(PASS_ITERATIONS)
+    while active.size and iterations[active[0]] < max_iterations:
+        left = max_iterations - int(iterations[active[0]])
+        budget = min(next(budgets, left), left)
+        last = budget == left
+        za, ra, sa, st, it = _run_padded(
+            lambda g, zz, sc: _solve_batch(g, zz, sc, budget, tolerance, last),
+            goals[active], z[active], scale[active])
+        z[active], residual[active], scale[active], status[active] = za, ra, sa, st
+        iterations[active] += it
+        active = active[st == Status.MAX_ITERATIONS]
+    return z, residual, status, iterations
+
+
+def _feasible(params: np.ndarray, vehicle: VehicleProfile) -> np.ndarray:
+    """`params: (n, 5)` -> `(n,)` bool, for float64 params."""
+    if vehicle not in _FEASIBLE_FNS:
+        _FEASIBLE_FNS[vehicle] = jax.jit(jax.vmap(lambda p: spiral.is_feasible(p, vehicle)))
+    (out,) = _run_padded(_FEASIBLE_FNS[vehicle], params)
+    return out.astype(bool)

@@ -1,0 +1,41 @@
+"""Every bound and default a user can hit, stated once; transports, CLI and engine import it."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+
+class VehicleProfile(NamedTuple):
+    """A car-like robot's steering geometry.
+
+    Attributes:
+      wheelbase_m: distance between the axles, metres (> 0).
+      max_steering_angle_rad: largest front-wheel angle, radians, in (0, pi/2).
+    """
+
+    wheelbase_m: float
+    max_steering_angle_rad: float
+
+    @property
+    def max_curvature(self) -> float:
+        """Largest |kappa| (1/m) the vehicle can follow: tan(delta_max) / L."""
+        return math.tan(self.max_steering_angle_rad) / self.wheelbase_m
+
+
+# F1TENTH: L = 0.33 m, delta_max = 0.4189 rad -> |kappa| <= 1.349 1/m.
+DEFAULT_VEHICLE = VehicleProfile(wheelbase_m=0.33, max_steering_angle_rad=0.4189)
+
+# Goal rows are (x, y, theta, kappa0, kappa_f); the last two default to 0 when a row has 3 or 4 columns.
+GOAL_COLUMNS: tuple[str, ...] = ("x", "y", "theta", "kappa0", "kappa_f")
+MIN_GOAL_COLUMNS = 3
+
+# Trajectory parameters: curvature at s = 0, sf/3, 2sf/3, sf and the arc length sf.
+PARAM_COLUMNS: tuple[str, ...] = ("kappa0", "kappa1", "kappa2", "kappa3", "arc_length")
+
+# State columns of a sampled trajectory.
+STATE_COLUMNS: tuple[str, ...] = ("s", "x", "y", "theta", "kappa")
+
+# Exact solver defaults (float64): a goal is converged when max |endpoint residual| <= this.
+SOLVER_TOLERANCE = 1e-6
+SOLVER_MAX_ITERATIONS = 50

@@ -1,8 +1,9 @@
 """The one error tree of trajgen, raised outside jit (inside jit, failure is a status value).
 
     TrajgenError
-     └── InvalidRequest      bad input: names the field (and row / column for tables)
-          └── InputFileError a goal or LUT file that cannot be read or parsed
+     ├── InvalidRequest      bad input: names the field (and row / column for tables)
+     │    └── InputFileError a goal or LUT file that cannot be read or parsed
+     └── ModelFileError      a model file that is missing, truncated, corrupt or mismatched
 """
 
 from __future__ import annotations
@@ -22,3 +23,7 @@ class InvalidRequest(TrajgenError, ValueError):
 
 class InputFileError(InvalidRequest):
     """A file that cannot be read or parsed; the message names path, row and column."""
+
+
+class ModelFileError(TrajgenError):
+    """A model file that is missing, truncated, corrupt or does not match its description."""

@@ -1,0 +1,194 @@
+"""The `trajgen` command: parse arguments, call one library function, report (Flax main.py style)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from trajgen.errors import InvalidRequest, TrajgenError
+from trajgen.limits import SOLVER_MAX_ITERATIONS, SOLVER_TOLERANCE
+
+# Exit statuses: 0 success, 1 a failure while running, 2 bad input or usage (argparse uses 2 too).
+EXIT_FAILURE = 1
+EXIT_BAD_INPUT = 2
+
+SOLVE_COLUMNS = ("x", "y", "theta", "kappa0", "kappa1", "kappa2", "kappa3", "arc_length",
+                 "converged", "residual", "feasible", "iterations")
+
+
+def _cmd_solve(args: argparse.Namespace) -> int:
+    from trajgen.core.solver import solve
+    from trajgen.tables import read_goals_csv, write_csv_atomic
+
+    goals = read_goals_csv(args.goals)
+    result = solve(goals, tolerance=args.tolerance, max_iterations=args.max_iterations)
+    rows = (
+        [*goal[:3], *params, bool(ok), float(res), bool(feas), int(it)]
+        for goal, params, ok, res, feas, it in zip(
+            goals, result.params, result.converged, result.residual, result.feasible,
+            result.iterations)
+    )
+    write_csv_atomic(args.output, SOLVE_COLUMNS, rows)
+    n, ok = len(goals), int(result.converged.sum())
+    print(f"solved {n} goals: {ok} converged, {n - ok} not converged, "
+          f"{int(result.feasible.sum())} feasible -> {args.output}", file=sys.stderr)
+    return 0
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"shard must be I/N, e.g. 0/4, got {text!r}") from None
+    if not (count >= 1 and 0 <= index < count):
+        raise argparse.ArgumentTypeError(f"shard must satisfy 0 <= I < N, got {text!r}")
+    return index, count
+
+
+def _cmd_lut(args: argparse.Namespace) -> int:
+    from trajgen.offline import lut
+    from trajgen.offline.grid import grid_from_specs, grid_from_toml
+
+    if args.merge:
+        meta = lut.merge_lut(args.parts or lut.default_parts_dir(args.output), args.output,
+                             keep_parts=args.keep_parts)
+        _print_lut_counts(meta, args.output)
+        return 0
+    specs = {name: getattr(args, name) for name in ("x", "y", "theta", "kappa0", "kappa_f")}
+    if args.config:
+        grid = grid_from_toml(args.config)
+        overrides = {k: v for k, v in specs.items() if v is not None}
+        if overrides:
+            grid = grid_from_specs({**{n: a["spec"] for n, a in grid.to_dict().items()}, **overrides})
+    else:
+        grid = grid_from_specs(specs)
+    print(f"lut: {grid.size:,} goals {grid.shape} in chunks of {args.chunk_size:,}", file=sys.stderr)
+    meta = lut.build_lut(grid, args.output, parts=args.parts, chunk_size=args.chunk_size,
+                         workers=args.workers, shard=args.shard, progress=not args.quiet,
+                         keep_parts=args.keep_parts,
+                         settings=lut.SolverSettings(args.tolerance, args.max_iterations))
+    if meta is None:
+        print(f"lut: shard {args.shard[0]}/{args.shard[1]} done; merge with "
+              f"`trajgen lut --merge -o {args.output}` once every shard has finished", file=sys.stderr)
+        return 0
+    _print_lut_counts(meta, args.output)
+    return 0
+
+
+def _print_lut_counts(meta: dict, output: Path) -> None:
+    c = meta["counts"]
+    wall = meta["seconds"]["wall"]
+    took = f" in {wall:.1f} s" if wall is not None else ""
+    print(f"lut: {c['goals']:,} goals{took}: {c['valid']:,} valid, {c['invalid']:,} invalid "
+          f"(no solution found), {c['feasible']:,} feasible, {c['infeasible']:,} valid but "
+          f"infeasible -> {output}", file=sys.stderr)
+
+
+def _not_yet(issue: int, what: str):
+    def run(args: argparse.Namespace) -> int:
+        print(f"trajgen {args.command}: not implemented yet ({what}; tracked in issue #{issue})",
+              file=sys.stderr)
+        return EXIT_FAILURE
+
+    return run
+
+
+def _add_solver_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tolerance", type=float, default=SOLVER_TOLERANCE,
+                        help="converged when max |endpoint residual| <= this (m, rad); "
+                             "default %(default)g")
+    parser.add_argument("--max-iterations", type=int, default=SOLVER_MAX_ITERATIONS,
+                        help="Newton iterations per initial guess; default %(default)s")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from trajgen import __version__
+    from trajgen.offline.grid import PAPER_GRID_SPEC
+    from trajgen.offline.lut import DEFAULT_CHUNK_SIZE
+
+    parser = argparse.ArgumentParser(
+        prog="trajgen",
+        description="Cubic-spiral trajectory generation for car-like robots (IRBFN): "
+                    "exact solver, look-up tables, training, evaluation and the planning service.")
+    parser.add_argument("--version", action="version", version=f"trajgen {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("serve", help="run the REST + gRPC planning service",
+                       description="Run the planning service (REST and gRPC) on the bundled model.")
+    p.set_defaults(run=_not_yet(5, "the REST/gRPC service"))
+
+    p = sub.add_parser("solve", help="solve goals from a CSV file exactly (damped Newton, float64)",
+                       description="Solve each goal of GOALS.csv exactly. Input header: "
+                                   "x,y,theta[,kappa0,kappa_f]. Output columns: "
+                                   + ",".join(SOLVE_COLUMNS) + " (kappa0 and kappa3 are the goal's "
+                                   "start and end curvature). Goals without a solution are written "
+                                   "with converged=false. Bad input exits with status 2 and "
+                                   "writes nothing.")
+    p.add_argument("goals", type=Path, help="input CSV with a header row")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output CSV")
+    _add_solver_options(p)
+    p.set_defaults(run=_cmd_solve)
+
+    p = sub.add_parser("generate", help="generate trajectories with the trained IRBFN",
+                       description="Generate trajectories for goals in a CSV file with the model.")
+    p.set_defaults(run=_not_yet(4, "the IRBFN planner"))
+
+    p = sub.add_parser(
+        "lut", help="build a look-up table of exact solutions over a goal grid",
+        description="Solve a grid of goals and store goal -> params (.npz plus a .json sidecar). "
+                    "Axes are START:STOP:STEP (stop inclusive) or one VALUE; numbers may use pi, "
+                    "e.g. -pi/2:pi/2:pi/32. The default is the paper's grid (3,996,993 goals). "
+                    "Chunks are written to OUTPUT.parts/ as they finish; rerunning the same command "
+                    "resumes. With --shard I/N several machines share one parts directory; "
+                    "then run --merge.")
+    for name, spec in PAPER_GRID_SPEC.items():
+        flag = "--" + name.replace("_", "-")
+        p.add_argument(flag, dest=name, default=None, metavar="SPEC",
+                       help=f"axis {name} (default {spec})")
+    p.add_argument("--config", type=Path, help="TOML file with a [grid] table (flags override it)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="merged LUT file (.npz)")
+    p.add_argument("--parts", type=Path, help="chunk directory (default OUTPUT.parts)")
+    p.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE,
+                   help="goals per chunk (default %(default)s)")
+    p.add_argument("--workers", type=int, help="processes (default: one per core on CPU)")
+    p.add_argument("--shard", type=_parse_shard, default=(0, 1), metavar="I/N",
+                   help="build only every N-th chunk starting at I (default 0/1: all)")
+    p.add_argument("--merge", action="store_true", help="only merge a complete parts directory")
+    p.add_argument("--keep-parts", action="store_true", help="keep the chunks after merging")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_solver_options(p)
+    p.set_defaults(run=_cmd_lut)
+
+    p = sub.add_parser("train", help="train an IRBFN on a look-up table",
+                       description="Train the IRBFN on a LUT built by `trajgen lut`.")
+    p.set_defaults(run=_not_yet(3, "IRBFN training"))
+
+    p = sub.add_parser("evaluate", help="evaluate a model against the paper's tables",
+                       description="Reproduce the paper's Table II and Fig. 3 with a model.")
+    p.set_defaults(run=_not_yet(3, "evaluation"))
+
+    p = sub.add_parser("bench", help="run the benchmarks in bench/",
+                       description="Run a benchmark and write its figures to docs/benchmarks.md.")
+    p.set_defaults(run=_not_yet(4, "benchmarks from the CLI; run `make bench` meanwhile"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except InvalidRequest as exc:
+        print(f"trajgen {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except TrajgenError as exc:
+        print(f"trajgen {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        print(f"trajgen {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

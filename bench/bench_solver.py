@@ -45,6 +45,8 @@ TOLERANCE = 1e-6
 MAX_ITERATIONS = 50
 MAX_HALVINGS = 6
 SIMPSON_INTERVALS = 64
+# A "converged" answer whose true endpoint error exceeds this (metres / radians) is spurious.
+SPURIOUS = 1e-3
 
 # ---------------------------------------------------------------------------------------------
 # numpy baseline
@@ -278,9 +280,14 @@ def run_size(n: int, repeats: int) -> dict:
     conv_n = conv_n_raw & (res_n["z"][:, 2] <= four_d)  # trajgen's definition: 0 < sf <= 4 d
     params_n = np.column_stack([goals[:, 3], res_n["z"][:, 0], res_n["z"][:, 1],
                                 goals[:, 4], res_n["z"][:, 2]])
-    both = conv_j & conv_n
-    err_j = true_endpoint_error(goals[conv_j], res_j.params[conv_j])
-    err_n = true_endpoint_error(goals[conv_n], params_n[conv_n])
+    # True endpoint error of every answer (independent accurate quadrature): an answer that is
+    # "converged" on a solver's own quadrature but misses the goal by more than SPURIOUS is an
+    # artefact of that quadrature (the spiral turns too fast for its nodes), not a solution.
+    err_j = true_endpoint_error(goals, res_j.params)
+    err_n = true_endpoint_error(goals, params_n)
+    spur_j, spur_n = conv_j & (err_j > SPURIOUS), conv_n & (err_n > SPURIOUS)
+    good_j, good_n = conv_j & ~spur_j, conv_n & ~spur_n
+    both = good_j & good_n
     dparams = np.abs(res_j.params[both] - params_n[both]).max(axis=1) if both.any() else np.zeros(1)
     status_counts = {int(s): int(c) for s, c in zip(*np.unique(res_j.status, return_counts=True))}
     return {
@@ -293,9 +300,15 @@ def run_size(n: int, repeats: int) -> dict:
         "iters_jax": float(res_j.iterations[conv_j].mean()) if conv_j.any() else float("nan"),
         "iters_jax_first": float(res_j1.iterations[res_j1.converged].mean()),
         "iters_np": float(res_n["iterations"][conv_n].mean()) if conv_n.any() else float("nan"),
-        "err_jax": float(err_j.max()) if err_j.size else float("nan"),
-        "err_np": float(err_n.max()) if err_n.size else float("nan"),
+        "spur_jax": int(spur_j.sum()), "spur_np": int(spur_n.sum()),
+        "miss_jax": int((conv_j & (err_j > TOLERANCE)).sum()),
+        "miss_np": int((conv_n & (err_n > TOLERANCE)).sum()),
+        "spur_jax_feasible": int((spur_j & res_j.feasible).sum()),
+        "spur_jax_maxerr": float(err_j[spur_j].max()) if spur_j.any() else 0.0,
+        "err_jax": float(err_j[good_j].max()) if good_j.any() else float("nan"),
+        "err_np": float(err_n[good_n].max()) if good_n.any() else float("nan"),
         "dparams": float(dparams.max()),
+        "n_diff": int((dparams > 1e-3).sum()),
         "status_jax": status_counts,
     }
 
@@ -316,15 +329,20 @@ def format_table(rows: list[dict]) -> str:
 
 def format_details(rows: list[dict]) -> str:
     head = ("| goals | mean iterations trajgen (first guess only) | mean iterations numpy "
-            "| only trajgen converged | only numpy converged | numpy answers with sf > 4 d "
-            "| max true endpoint error trajgen | max true endpoint error numpy "
-            "| max abs param difference | trajgen status counts |")
+            "| only trajgen converged | only numpy converged | numpy converged with sf > 4 d "
+            f"| spurious trajgen (true error > {SPURIOUS:g}; worst; of them feasible) "
+            "| spurious numpy "
+            f"| converged with true error > {TOLERANCE:g}: trajgen; numpy "
+            "| max true error trajgen, non-spurious | max true error numpy, non-spurious "
+            "| max abs param difference (both non-spurious; > 1e-3) | trajgen status counts |")
     lines = [head, "|" + "|".join(["---:"] * (head.count("|") - 1)) + "|"]
     for r in rows:
         lines.append(
             f"| {r['n']:,} | {r['iters_jax']:.2f} ({r['iters_jax_first']:.2f}) | {r['iters_np']:.2f} "
             f"| {r['only_jax']:,} | {r['only_np']:,} | {r['np_loops']:,} "
-            f"| {r['err_jax']:.1e} | {r['err_np']:.1e} | {r['dparams']:.1e} "
+            f"| {r['spur_jax']:,}; {r['spur_jax_maxerr']:.2g} m; {r['spur_jax_feasible']:,} "
+            f"| {r['spur_np']:,} | {r['miss_jax']:,}; {r['miss_np']:,} "
+            f"| {r['err_jax']:.1e} | {r['err_np']:.1e} | {r['dparams']:.1e}; {r['n_diff']:,} "
             f"| {r['status_jax']} |")
     return "\n".join(lines)
 
@@ -342,6 +360,21 @@ def machine() -> dict:
         "numpy": np.__version__,
         "openblas": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
     }
+
+
+def source_revision() -> str:
+    """The git commit of the checkout, and which files under service/ differ from it."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, check=True,
+                              capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "service"], cwd=ROOT,
+                               check=True, capture_output=True, text=True).stdout.split("\n")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+    dirty = [line[3:] for line in dirty if line.strip()]
+    return f"commit {head}" + (f", with uncommitted changes to {', '.join(dirty)}" if dirty else "")
 
 
 def write_section(text: str) -> None:
@@ -380,6 +413,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     sizes = args.sizes or ([500, 10_000] if args.quick else [500, 100_000])
 
+    revision = source_revision()  # before the runs: the code that is imported and timed
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     jac_err = check_jacobian(make_goals(64, seed=SEED + 1))
     print(f"Jacobian check vs central differences (64 goals): max rel. error {jac_err:.1e}")
 
@@ -392,6 +427,7 @@ def main(argv: list[str] | None = None) -> int:
               f"(best of {repeats})", flush=True)
 
     info = machine()
+    info["source"] = revision
     table, details = format_table(rows), format_details(rows)
     print()
     print(table)
@@ -410,8 +446,10 @@ same goals in the same run.
 
 - Command: `{command_line()}`
 - Date: {date}
+- Source: {info['source']}
 - Machine: {info['platform']}, Python {info['python']}, os.cpu_count() = {info['cpu_count']},
-  CPU "{info['cpu_model']}" (shared with other work while measuring; treat figures as +-20 %)
+  CPU "{info['cpu_model']}"; 1-minute load average {load:.1f} when the run started (the machine
+  is shared with other work; with a load above the core count, treat figures as +-30 %)
 - jax {info['jax']} (backend: {info['jax_backend']}), numpy {info['numpy']},
   OPENBLAS_NUM_THREADS {info['openblas']}
 - Goals: x in [1, 10], y in [-6, 6], theta in [-pi/2, pi/2], kappa0 in [-1, 1] uniform, kappa_f = 0,
@@ -428,8 +466,15 @@ same goals in the same run.
 
 {table}
 
-Details (true endpoint error evaluated with an independent 256-node Gauss-Legendre quadrature
-over the converged goals of each solver; parameter difference over goals both solved):
+Details. "True error" is the endpoint error of a solver's answer evaluated with an independent
+256-node composite Gauss-Legendre quadrature (~1e-13 m); a "spurious" answer is converged on the
+solver's own quadrature but misses the goal by more than {SPURIOUS:g} (a spiral that turns too fast
+for the quadrature's nodes). The parameter difference is over goals both solvers solved
+non-spuriously; a difference above 1e-3 means they found different solutions (cubic-spiral goals
+can have several). "feasible" is trajgen's vehicle flag (|kappa| <= 1.349 1/m). The numpy
+baseline is only as accurate as Simpson with {SIMPSON_INTERVALS} intervals (its converged answers
+typically miss the true goal by 1e-6 to 1e-3 m, most for long spirals), while trajgen iterates to
+1e-9 on a 48-node Gauss-Legendre rule; the speeds are therefore not at equal accuracy.
 
 {details}
 

@@ -14,6 +14,7 @@ still iterating, and retries the failed ones from fallback initial guesses.
 from __future__ import annotations
 
 import enum
+import functools
 from typing import NamedTuple
 
 import jax
@@ -43,16 +44,17 @@ class Status(enum.IntEnum):
     SINGULAR = 3  # the 3x3 Jacobian was (numerically) singular
     NOT_FINITE = 4  # the iterate or residual became NaN/inf
     BAD_LENGTH = 5  # the solution needs sf <= 0 or sf > MAX_LENGTH_RATIO * d (a loop)
+    UNRESOLVED = 6  # the spiral curls too fast for the verification quadrature to vouch for it
 
 
 _RUNNING = -1
-# Step lengths tried along the Newton direction, largest first (evaluated together, vectorised),
-# times a per-goal step scale: when none of them reduces the residual the scale drops by
-# STEP_SHRINK and the next iteration tries shorter steps; after a success it grows back towards 1.
-# A goal whose scale falls below MIN_STEP_SCALE has stalled.
-LINE_SEARCH_STEPS = (1.0, 0.5, 0.25, 0.1)
-STEP_SHRINK = 0.05
-MIN_STEP_SCALE = 1e-5
+# Backtracking spread over iterations: each iteration tries ONE step, scale * Newton step. If it does
+# not reduce |r|^2 enough (Armijo) the iterate stays and the scale shrinks by STEP_SHRINK; after a
+# success the scale doubles back towards 1. The residual and Jacobian at the trial point come from
+# one quadrature pass, so an iteration costs one evaluation (a vectorised multi-step line search
+# cost five). A goal whose scale falls below MIN_STEP_SCALE has stalled.
+STEP_SHRINK = 0.25
+MIN_STEP_SCALE = 1e-4
 # Armijo constant on |r|^2 (its directional derivative along the Newton step is -2 |r|^2).
 ARMIJO = 1e-4
 # A spiral longer than this many times the straight distance is a loop, not an answer.
@@ -63,8 +65,13 @@ STOP_FACTOR = 1e-3
 # Iteration budgets of successive passes (the last one gets whatever is left of max_iterations);
 # after each pass only the goals still improving continue, on a compacted batch.
 PASS_ITERATIONS = (8, 8, 16)
+# Converged goals are re-checked with this finer quadrature (it resolves max |kappa| sf <= 48 rad,
+# see spiral.MAX_TURN_PER_PANEL), and polished with up to POLISH_ITERATIONS Newton steps on it when
+# the working quadrature's answer is not already exact on it.
+VERIFY_PANELS = 12
+POLISH_ITERATIONS = 8
 # Batches are padded to one of these sizes so that `solve` compiles a handful of shapes only.
-BATCH_SIZES = (64, 256, 1024, 4096, 16384)
+BATCH_SIZES = (256, 2048, 16384)
 
 
 class SolveResult(NamedTuple):
@@ -186,9 +193,17 @@ def params_from(goal: Array, z: Array) -> Array:
     return jnp.stack([goal[3], z[0], z[1], goal[4], z[2]])
 
 
-def endpoint_residual(goal: Array, z: Array) -> Array:
-    """`(3,)` endpoint pose minus the goal pose (x, y, theta)."""
-    return spiral.endpoint(params_from(goal, z)) - goal[:3]
+def endpoint_residual(goal: Array, z: Array, *, panels: int = spiral.ENDPOINT_PANELS) -> Array:
+    """`(3,)` endpoint pose minus the goal pose (x, y, theta), with a `panels`-panel quadrature."""
+    return spiral.endpoint(params_from(goal, z), panels=panels) - goal[:3]
+
+
+def residual_and_jacobian(
+    goal: Array, z: Array, *, panels: int = spiral.ENDPOINT_PANELS
+) -> tuple[Array, Array]:
+    """`endpoint_residual` and its `(3, 3)` Jacobian with respect to z = (kappa1, kappa2, sf)."""
+    pose, jac = spiral.endpoint_and_jacobian(params_from(goal, z), panels=panels)
+    return pose - goal[:3], jac[:, jnp.array([1, 2, 4])]
 
 
 def solve_3x3(a: Array, b: Array) -> tuple[Array, Array]:
@@ -212,9 +227,10 @@ def solve_3x3(a: Array, b: Array) -> tuple[Array, Array]:
 
 
 class _NewtonState(NamedTuple):
-    z: Array  # (3,)
-    residual: Array  # (3,)
-    step_scale: Array  # () line-search scale in (0, 1]
+    z: Array  # (3,) current iterate
+    residual: Array  # (3,) at z
+    jacobian: Array  # (3, 3) at z
+    step_scale: Array  # () fraction of the Newton step to try next, in (0, 1]
     status: Array  # () int32, _RUNNING while iterating
     iterations: Array  # () int32
 
@@ -223,70 +239,66 @@ def _length_ok(goal: Array, sf: Array) -> Array:
     return (sf > 0) & (sf <= MAX_LENGTH_RATIO * straight_distance(goal))
 
 
-def newton_step(
-    goal: Array, z: Array, residual: Array, step_scale: Array
-) -> tuple[Array, Array, Array, Array]:
-    """One damped Newton step with a vectorised backtracking line search.
+def newton_step(goal: Array, state: _NewtonState, *, panels: int) -> _NewtonState:
+    """One damped Newton iteration: try z + scale * step, keep it if |r|^2 drops enough.
 
     Args:
-      goal: `(5,)`; z: `(3,)` current iterate; residual: `(3,)` at z; step_scale: `()` in (0, 1].
+      goal: `(5,)`; state: the iterate; panels: static quadrature panels.
     Returns:
-      (z_new `(3,)`, residual_new `(3,)`, step_scale_new `()`,
-       status `()` int32: _RUNNING, or STALLED / SINGULAR).
+      The next state (status _RUNNING, STALLED or SINGULAR; iterations + 1).
     """
-    jac = jax.jacfwd(lambda zz: endpoint_residual(goal, zz))(z)
-    step, ok = solve_3x3(jac, -residual)
-    alphas = step_scale * jnp.asarray(LINE_SEARCH_STEPS, dtype=z.dtype)
-    cands = z[None, :] + alphas[:, None] * step[None, :]  # (steps, 3)
-    cand_res = jax.vmap(lambda zz: endpoint_residual(goal, zz))(cands)
-    merit0 = residual @ residual
-    merit = jnp.sum(cand_res**2, axis=1)
+    step, ok = solve_3x3(state.jacobian, -state.residual)
+    trial = state.z + state.step_scale * step
+    trial_res, trial_jac = residual_and_jacobian(goal, trial, panels=panels)
+    merit0 = state.residual @ state.residual
     accept = (
-        (merit <= (1 - 2 * ARMIJO * alphas) * merit0)
-        & _length_ok(goal, cands[:, 2])
-        & jnp.all(jnp.isfinite(cand_res), axis=1)
+        ok
+        & (trial_res @ trial_res <= (1 - 2 * ARMIJO * state.step_scale) * merit0)
+        & _length_ok(goal, trial[2])
+        & jnp.all(jnp.isfinite(trial_res))
+        & jnp.all(jnp.isfinite(trial_jac))
     )
-    first = jnp.argmax(accept)
-    found = jnp.any(accept) & ok
-    new_scale = jnp.where(found, jnp.minimum(1.0, 4.0 * alphas[first]), step_scale * STEP_SHRINK)
-    status = jnp.where(new_scale >= MIN_STEP_SCALE, _RUNNING, Status.STALLED)
+    scale = jnp.where(accept, jnp.minimum(1.0, 2 * state.step_scale), STEP_SHRINK * state.step_scale)
+    status = jnp.where(scale >= MIN_STEP_SCALE, _RUNNING, Status.STALLED)
     status = jnp.where(ok, status, Status.SINGULAR)
-    return (
-        jnp.where(found, cands[first], z),
-        jnp.where(found, cand_res[first], residual),
-        new_scale,
+    return _NewtonState(
+        jnp.where(accept, trial, state.z),
+        jnp.where(accept, trial_res, state.residual),
+        jnp.where(accept, trial_jac, state.jacobian),
+        scale,
         status.astype(jnp.int32),
+        state.iterations + 1,
     )
 
 
 def newton_solve(
-    goal: Array, z0: Array, step_scale0: Array, *, max_iterations: Array, tolerance: Array
+    goal: Array, z0: Array, step_scale0: Array, *, max_iterations: Array, tolerance: Array,
+    panels: int = spiral.ENDPOINT_PANELS,
 ) -> _NewtonState:
     """Damped Newton from z0 until max |r| <= tolerance * STOP_FACTOR or max_iterations steps.
 
     Args:
-      goal: `(5,)`; z0: `(3,)`; step_scale0: `()` line-search scale to start with (1 on a fresh start).
+      goal: `(5,)`; z0: `(3,)`; step_scale0: `()` step scale to start with (1 on a fresh start).
       max_iterations, tolerance: `()` values (traced, so changing them does not recompile).
+      panels: static quadrature panels.
     Returns:
       `_NewtonState` with status _RUNNING (budget spent, still improving), CONVERGED, STALLED, ...
     """
-    r0 = endpoint_residual(goal, z0)
     stop = tolerance * STOP_FACTOR
 
     def running(state: _NewtonState) -> Array:
         return (state.status == _RUNNING) & (state.iterations < max_iterations)
 
     def body(state: _NewtonState) -> _NewtonState:
-        z, r, scale, status = newton_step(goal, state.z, state.residual, state.step_scale)
-        finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(r))
-        status = jnp.where(finite, status, Status.NOT_FINITE)
-        status = jnp.where((status == _RUNNING) & (jnp.max(jnp.abs(r)) <= stop), Status.CONVERGED, status)
-        return _NewtonState(z, r, scale, status.astype(jnp.int32), state.iterations + 1)
+        state = newton_step(goal, state, panels=panels)
+        done = (state.status == _RUNNING) & (jnp.max(jnp.abs(state.residual)) <= stop)
+        return state._replace(status=jnp.where(done, Status.CONVERGED, state.status).astype(jnp.int32))
 
-    start_ok = jnp.all(jnp.isfinite(r0)) & _length_ok(goal, z0[2])
+    r0, j0 = residual_and_jacobian(goal, z0, panels=panels)
+    start_ok = jnp.all(jnp.isfinite(r0)) & jnp.all(jnp.isfinite(j0)) & _length_ok(goal, z0[2])
     status0 = jnp.where(start_ok, _RUNNING, Status.NOT_FINITE)
     status0 = jnp.where(start_ok & (jnp.max(jnp.abs(r0)) <= stop), Status.CONVERGED, status0)
-    state = _NewtonState(z0, r0, step_scale0, status0.astype(jnp.int32), jnp.zeros((), jnp.int32))
+    state = _NewtonState(z0, r0, j0, step_scale0, status0.astype(jnp.int32), jnp.zeros((), jnp.int32))
     return jax.lax.while_loop(running, body, state)
 
 
@@ -305,9 +317,9 @@ def _final_status(goal: Array, state: _NewtonState, tolerance: Array, last_pass:
     return jnp.where((status == Status.CONVERGED) & ~length_ok, Status.BAD_LENGTH, status).astype(jnp.int32)
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames="panels")
 def _solve_batch(goals: Array, z0: Array, step_scale0: Array, max_iterations: Array,
-                 tolerance: Array, last_pass: Array):
+                 tolerance: Array, last_pass: Array, *, panels: int = spiral.ENDPOINT_PANELS):
     """Newton on a batch: goals `(b, 5)`, z0 `(b, 3)`, step_scale0 `(b,)`; the rest `()`.
 
     Returns:
@@ -315,15 +327,31 @@ def _solve_batch(goals: Array, z0: Array, step_scale0: Array, max_iterations: Ar
     """
 
     def one(goal: Array, z: Array, scale: Array):
-        state = newton_solve(goal, z, scale, max_iterations=max_iterations, tolerance=tolerance)
+        state = newton_solve(goal, z, scale, max_iterations=max_iterations, tolerance=tolerance,
+                             panels=panels)
         status = _final_status(goal, state, tolerance, last_pass)
         return state.z, jnp.max(jnp.abs(state.residual)), state.step_scale, status, state.iterations
 
     return jax.vmap(one)(goals, z0, step_scale0)
 
 
-_GUESS_FNS = {g: jax.jit(jax.vmap(g)) for g in GUESSES}
-_FEASIBLE_FNS: dict[VehicleProfile, object] = {}
+@jax.jit
+def _guesses(goals: Array, which: Array) -> Array:
+    """Initial guess number `which` (index into GUESSES) for each goal: `(b, 5)` -> `(b, 3)`."""
+    return jax.vmap(lambda goal: jax.lax.switch(which, GUESSES, goal))(goals)
+
+
+@jax.jit
+def _verification(goals: Array, z: Array, vehicle: VehicleProfile):
+    """Fine-quadrature check: goals `(b, 5)`, z `(b, 3)` -> max |residual|, resolved, feasible `(b,)`."""
+
+    def one(goal: Array, zz: Array):
+        params = params_from(goal, zz)
+        residual = endpoint_residual(goal, zz, panels=VERIFY_PANELS)
+        return (jnp.max(jnp.abs(residual)), spiral.is_resolved(params, panels=VERIFY_PANELS),
+                spiral.is_feasible(params, vehicle))
+
+    return jax.vmap(one)(goals, z)
 
 
 def _padded_size(n: int) -> int:
@@ -380,25 +408,27 @@ def solve(
         residual = np.full(n, np.inf)
         status = np.full(n, Status.MAX_ITERATIONS, dtype=np.int32)
         iterations = np.zeros(n, dtype=np.int32)
-        for guess in GUESSES:
+        for which in range(len(GUESSES)):
             todo = np.flatnonzero(status != Status.CONVERGED)
             if todo.size == 0:
                 break
             g = goal_rows[todo]
-            (z0,) = _run_padded(_GUESS_FNS[guess], g)
+            (z0,) = _run_padded(lambda gg: _guesses(gg, which), g)
             zt, rt, st, it = _newton_in_passes(g, z0, max_iterations, tolerance)
             # Keep the best attempt per goal: a later guess only replaces a worse earlier answer.
             better = (rt < residual[todo]) | (st == Status.CONVERGED)
             take = todo[better]
             z[take], residual[take], status[take] = zt[better], rt[better], st[better]
             iterations[todo] += it
+        feasible = _verify(goal_rows, z, residual, status, iterations, tolerance, vehicle)
         params = np.column_stack([goal_rows[:, 3], z[:, 0], z[:, 1], goal_rows[:, 4], z[:, 2]])
         converged = status == Status.CONVERGED
-        feasible = converged & _feasible(params, vehicle)
-    return SolveResult(params, residual, status.astype(np.int8), iterations, converged, feasible)
+    return SolveResult(params, residual, status.astype(np.int8), iterations, converged,
+                       converged & feasible)
 
 
-def _newton_in_passes(goals: np.ndarray, z0: np.ndarray, max_iterations: int, tolerance: float):
+def _newton_in_passes(goals: np.ndarray, z0: np.ndarray, max_iterations: int, tolerance: float,
+                      *, panels: int = spiral.ENDPOINT_PANELS):
     """Run Newton in passes of PASS_ITERATIONS, each continuing only the goals still iterating.
 
     A vmapped while loop runs until its slowest goal stops, so one long pass would make every goal
@@ -419,7 +449,7 @@ def _newton_in_passes(goals: np.ndarray, z0: np.ndarray, max_iterations: int, to
         budget = min(next(budgets, left), left)
         last = budget == left
         za, ra, sa, st, it = _run_padded(
-            lambda g, zz, sc: _solve_batch(g, zz, sc, budget, tolerance, last),
+            lambda g, zz, sc: _solve_batch(g, zz, sc, budget, tolerance, last, panels=panels),
             goals[active], z[active], scale[active])
         z[active], residual[active], scale[active], status[active] = za, ra, sa, st
         iterations[active] += it
@@ -427,9 +457,36 @@ def _newton_in_passes(goals: np.ndarray, z0: np.ndarray, max_iterations: int, to
     return z, residual, status, iterations
 
 
-def _feasible(params: np.ndarray, vehicle: VehicleProfile) -> np.ndarray:
-    """`params: (n, 5)` -> `(n,)` bool, for float64 params."""
-    if vehicle not in _FEASIBLE_FNS:
-        _FEASIBLE_FNS[vehicle] = jax.jit(jax.vmap(lambda p: spiral.is_feasible(p, vehicle)))
-    (out,) = _run_padded(_FEASIBLE_FNS[vehicle], params)
-    return out.astype(bool)
+def _verify(goals: np.ndarray, z: np.ndarray, residual: np.ndarray, status: np.ndarray,
+            iterations: np.ndarray, tolerance: float, vehicle: VehicleProfile) -> np.ndarray:
+    """Re-check converged goals with the fine quadrature, in place; polish or reject them.
+
+    The working quadrature (ENDPOINT_PANELS) is exact to ~1e-9 m for ordinary spirals, but long
+    looping or wildly curling ones can alias; the fine one (VERIFY_PANELS) must agree and must
+    resolve the spiral. Goals whose fine residual is not yet far below the tolerance get a few
+    Newton steps with the fine quadrature; the residual reported is always the fine one.
+
+    Returns:
+      `(n,)` bool feasible (meaningful where converged).
+    """
+    feasible = np.zeros(len(goals), dtype=bool)
+    ok = np.flatnonzero(status == Status.CONVERGED)
+    if ok.size == 0:
+        return feasible
+
+    def check(rows: np.ndarray):
+        return _run_padded(lambda g, zz: _verification(g, zz, vehicle), goals[rows], z[rows])
+
+    fine, resolved, feas = check(ok)
+    polish = ok[fine > tolerance * STOP_FACTOR]
+    if polish.size:
+        zp, _, sp, ip = _newton_in_passes(goals[polish], z[polish], POLISH_ITERATIONS, tolerance,
+                                          panels=VERIFY_PANELS)
+        z[polish], status[polish] = zp, sp
+        iterations[polish] += ip
+        fine, resolved, feas = check(ok)
+    residual[ok] = fine
+    status[ok] = np.where(fine > tolerance, Status.MAX_ITERATIONS, status[ok])
+    status[ok] = np.where(resolved, status[ok], Status.UNRESOLVED)
+    feasible[ok] = feas
+    return feasible

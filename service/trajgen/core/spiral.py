@@ -16,6 +16,7 @@ that heading.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -46,11 +47,16 @@ CURVATURE_BASIS = _lagrange_basis()
 # theta(u) = sf * k @ HEADING_BASIS @ [1, u, ..., u^4]  (exact integral of the curvature over s).
 HEADING_BASIS = np.array([npoly.polyint(row) for row in CURVATURE_BASIS])
 
-# Endpoint quadrature: composite Gauss-Legendre, ENDPOINT_PANELS panels of GAUSS_ORDER nodes on [0, 1].
-# Measured against an adaptive reference (tests/core/test_spiral.py) in float64: < 5e-9 m for arc
-# lengths up to 20 m turning up to 12 rad in total (3 panels: 5e-7 m, 2 panels: 1e-4 m).
+# Endpoint quadrature: composite Gauss-Legendre, `panels` panels of GAUSS_ORDER nodes on [0, 1].
+# Measured against an adaptive reference (tests/core/test_spiral.py) in float64 with 4 panels:
+# < 5e-9 m for arc lengths up to 20 m turning up to 12 rad in total (3 panels: 5e-7 m, 2: 1e-4 m).
 GAUSS_ORDER = 8
 ENDPOINT_PANELS = 6
+# 8-point Gauss-Legendre integrates cos(phase) with a phase change of 4 rad over a panel to 1e-13
+# (6 rad: 1e-10, 8 rad: 1e-8). A spiral is resolved by a quadrature when max |kappa| * sf / panels
+# stays below this, which bounds the heading change per panel; beyond it the quadrature can alias
+# and a solver could "converge" on a wildly curling spiral that does not reach the goal.
+MAX_TURN_PER_PANEL = 4.0
 # Sampled states integrate each gap between consecutive samples with at least this many nodes, and
 # with at least ENDPOINT_PANELS * GAUSS_ORDER nodes in total, so few samples stay as accurate as many.
 MIN_NODES_PER_GAP = 4
@@ -73,13 +79,22 @@ def _composite_nodes(edges: np.ndarray, order: int) -> tuple[np.ndarray, np.ndar
     return edges[:-1, None] + widths * t[None, :], widths * w[None, :]
 
 
-_ENDPOINT_U, _ENDPOINT_W = (a.ravel() for a in _composite_nodes(
-    np.linspace(0.0, 1.0, ENDPOINT_PANELS + 1), GAUSS_ORDER))
+@functools.cache
+def _endpoint_nodes(panels: int) -> tuple[np.ndarray, np.ndarray]:
+    """`(panels * GAUSS_ORDER,)` nodes and weights of the composite rule on [0, 1]."""
+    nodes, weights = _composite_nodes(np.linspace(0.0, 1.0, panels + 1), GAUSS_ORDER)
+    return nodes.ravel(), weights.ravel()
 
 
 def _powers(u: Array, degree: int) -> Array:
-    """`u: (...)` -> `(..., degree + 1)` of u^0 .. u^degree."""
-    return u[..., None] ** jnp.arange(degree + 1, dtype=u.dtype)
+    """`u: (...)` -> `(..., degree + 1)` of u^0 .. u^degree.
+
+    Built by repeated products, not `u ** arange`, whose derivative is NaN at u = 0 (0 * 0^-1).
+    """
+    cols = [jnp.ones_like(u)]
+    for _ in range(degree):
+        cols.append(cols[-1] * u)
+    return jnp.stack(cols, axis=-1)
 
 
 def _knots(params: Array) -> Array:
@@ -157,19 +172,59 @@ def final_heading(params: Array) -> Array:
     return sf * (k0 + 3 * k1 + 3 * k2 + k3) / 8
 
 
-def endpoint(params: Array) -> Array:
+def endpoint(params: Array, *, panels: int = ENDPOINT_PANELS) -> Array:
     """The pose at s = sf.
 
     Args:
       params: `(5,)`.
+      panels: static number of 8-point Gauss-Legendre panels for x and y.
     Returns:
       `(3,)` = (x, y, theta) in metres and radians; theta is exact, x and y by quadrature.
     """
-    u = jnp.asarray(_ENDPOINT_U, dtype=params.dtype)
-    w = jnp.asarray(_ENDPOINT_W, dtype=params.dtype)
-    theta = _heading_at_u(params, u)
+    _, w_nodes = _endpoint_nodes(panels)
+    w = jnp.asarray(w_nodes, dtype=params.dtype)
     sf = _arc_length(params)
+    theta = sf * (_knots(params) @ jnp.asarray(_heading_basis_at(panels), dtype=params.dtype))
     return jnp.stack([sf * (w @ jnp.cos(theta)), sf * (w @ jnp.sin(theta)), final_heading(params)])
+
+
+def endpoint_and_jacobian(params: Array, *, panels: int = ENDPOINT_PANELS) -> tuple[Array, Array]:
+    """The endpoint and its exact Jacobian with respect to params, from one set of cos/sin values.
+
+    With theta_i = sf * sum_j k_j H_j(u_i) at the quadrature nodes:
+    dx/dk_j = -sf^2 sum w_i H_j(u_i) sin theta_i, dy/dk_j = sf^2 sum w_i H_j(u_i) cos theta_i,
+    dx/dsf = sum w_i (cos theta_i - theta_i sin theta_i), dy/dsf = sum w_i (sin + theta cos),
+    and theta_f = sf (k0 + 3 k1 + 3 k2 + k3) / 8. `jax.jacfwd(endpoint)` gives the same (tested),
+    at about twice the cost.
+
+    Args:
+      params: `(5,)`.
+      panels: static number of quadrature panels.
+    Returns:
+      endpoint `(3,)` and jacobian `(3, 5)` (rows x, y, theta; columns k0, k1, k2, k3, sf).
+    """
+    dtype = params.dtype
+    u_nodes, w_nodes = _endpoint_nodes(panels)
+    heading_basis = jnp.asarray(_heading_basis_at(panels), dtype=dtype)  # (4, nodes)
+    w = jnp.asarray(w_nodes, dtype=dtype)
+    knots, sf = _knots(params), _arc_length(params)
+    per_metre = knots @ heading_basis  # theta / sf at the nodes
+    theta = sf * per_metre
+    cos_w, sin_w = w * jnp.cos(theta), w * jnp.sin(theta)
+    x, y = sf * cos_w.sum(), sf * sin_w.sum()
+    simpson = jnp.asarray([1.0, 3.0, 3.0, 1.0], dtype=dtype) / 8
+    theta_f = sf * (knots @ simpson)
+    d_x = jnp.concatenate([-sf**2 * (heading_basis @ sin_w), (cos_w - theta * sin_w).sum()[None]])
+    d_y = jnp.concatenate([sf**2 * (heading_basis @ cos_w), (sin_w + theta * cos_w).sum()[None]])
+    d_theta = jnp.concatenate([sf * simpson, (knots @ simpson)[None]])
+    return jnp.stack([x, y, theta_f]), jnp.stack([d_x, d_y, d_theta])
+
+
+@functools.cache
+def _heading_basis_at(panels: int) -> np.ndarray:
+    """`(4, nodes)` H_j(u_i): theta(u_i) = sf * k @ this, at the endpoint quadrature nodes."""
+    u, _ = _endpoint_nodes(panels)
+    return HEADING_BASIS @ (u[None, :] ** np.arange(5)[:, None])
 
 
 def position(params: Array, s: Array) -> Array:
@@ -183,8 +238,9 @@ def position(params: Array, s: Array) -> Array:
     """
     sf = _arc_length(params)
     u_end = s / sf
-    u_nodes = jnp.asarray(_ENDPOINT_U, dtype=params.dtype)
-    w = jnp.asarray(_ENDPOINT_W, dtype=params.dtype)
+    u_np, w_np = _endpoint_nodes(ENDPOINT_PANELS)
+    u_nodes = jnp.asarray(u_np, dtype=params.dtype)
+    w = jnp.asarray(w_np, dtype=params.dtype)
     theta = _heading_at_u(params, u_end[:, None] * u_nodes[None, :])  # (m, nodes)
     scale = (sf * u_end)[:, None]
     return jnp.stack([(jnp.cos(theta) * w).sum(-1), (jnp.sin(theta) * w).sum(-1)], -1) * scale
@@ -264,6 +320,17 @@ def max_abs_curvature(params: Array) -> Array:
     ])
     cands = jnp.clip(cands, 0.0, 1.0)
     return jnp.max(jnp.abs(_powers(cands, 3) @ alpha))
+
+
+def is_resolved(params: Array, *, panels: int = ENDPOINT_PANELS) -> Array:
+    """Whether a `panels`-panel endpoint quadrature resolves this spiral (see MAX_TURN_PER_PANEL).
+
+    Args:
+      params: `(5,)`.
+    Returns:
+      `()` bool.
+    """
+    return max_abs_curvature(params) * jnp.abs(_arc_length(params)) <= MAX_TURN_PER_PANEL * panels
 
 
 def is_feasible(params: Array, vehicle: VehicleProfile = DEFAULT_VEHICLE) -> Array:

@@ -19,6 +19,7 @@ import os
 import platform
 import tempfile
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -140,7 +141,7 @@ def _chunk_is_complete(path: Path, expected_goals: np.ndarray) -> bool:
                 return False
             return data["goals"].shape == expected_goals.shape and np.array_equal(
                 data["goals"], expected_goals)
-    except (OSError, ValueError, EOFError, KeyError):
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
         return False
 
 
@@ -339,7 +340,7 @@ def load_lut(path: str | os.PathLike[str]) -> Lut:
         raise InputFileError(f"{path}: no such LUT file", field="lut") from None
     except KeyError as exc:
         raise InputFileError(f"{path}: not a trajgen LUT (array {exc} missing)", field="lut") from None
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise InputFileError(f"{path}: unreadable LUT ({exc})", field="lut") from None
     try:
         meta = json.loads(str(arrays.pop("meta")))

@@ -1,0 +1,114 @@
+"""The `trajgen` command line: help on every subcommand, `solve` on CSV files, bad input."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from trajgen import solve
+from trajgen.cli import SOLVE_COLUMNS, build_parser, main
+from trajgen.offline import lut
+
+SUBCOMMANDS = ("serve", "solve", "generate", "lut", "train", "evaluate", "bench")
+
+
+def test_every_subcommand_has_help():
+    # through a real process, as a user runs it
+    out = subprocess.run([sys.executable, "-m", "trajgen", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    for name in SUBCOMMANDS:
+        assert name in out.stdout
+    parser = build_parser()
+    for name in SUBCOMMANDS:
+        with pytest.raises(SystemExit) as info:
+            parser.parse_args([name, "--help"])
+        assert info.value.code == 0
+
+
+@pytest.mark.parametrize("name", ["serve", "generate", "train", "evaluate", "bench"])
+def test_unbuilt_subcommands_say_so_and_fail(name, capsys):
+    assert main([name]) == 1
+    assert "not implemented yet" in capsys.readouterr().err
+
+
+def test_solve_writes_the_documented_columns(tmp_path, capsys):
+    goals = tmp_path / "goals.csv"
+    goals.write_text("x,y,theta,kappa0,kappa_f\n5,1,0.2,0,0\n3,-2,-0.5,0.3,0.1\n"
+                     "0,0,0.5,0,0\n\n")
+    out = tmp_path / "out.csv"
+    assert main(["solve", str(goals), "-o", str(out)]) == 0
+    assert "solved 3 goals" in capsys.readouterr().err
+    with out.open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0]) == list(SOLVE_COLUMNS)
+    expected = solve(np.array([[5, 1, 0.2, 0, 0], [3, -2, -0.5, 0.3, 0.1], [0, 0, 0.5, 0, 0]]))
+    for row, params, ok in zip(rows, expected.params, expected.converged):
+        assert row["converged"] == ("true" if ok else "false")
+        got = [float(row[c]) for c in ("kappa0", "kappa1", "kappa2", "kappa3", "arc_length")]
+        np.testing.assert_allclose(got, params, atol=1e-12)
+    assert float(rows[1]["kappa3"]) == 0.1
+    assert rows[2]["converged"] == "false"  # turning on the spot: no spiral does it
+
+
+def test_solve_three_columns_in_any_order(tmp_path):
+    goals = tmp_path / "g.csv"
+    goals.write_text("theta,x,y\n0.2,5,1\n")
+    out = tmp_path / "o.csv"
+    assert main(["solve", str(goals), "-o", str(out)]) == 0
+    row = next(csv.DictReader(out.open()))
+    assert (float(row["x"]), float(row["y"]), float(row["theta"])) == (5.0, 1.0, 0.2)
+
+
+BAD_FILES = [
+    ("x,y\n1,2\n", "missing column(s) theta"),
+    ("x,y,theta\n1,abc,0\n", "line 2, column y: 'abc' is not a number"),
+    ("x,y,theta\n1,2,0\n1,nan,0\n", "line 3, column y: 'nan' is not a finite number"),
+    ("x,y,theta\n1,2,inf\n", "line 2, column theta: 'inf' is not a finite number"),
+    ("", "empty file"),
+    ("x,y,theta\n", "no goal rows"),
+    ("x,y,theta\n1,2\n", "line 2: expected 3 fields"),
+    ("x,y,theta,speed\n1,2,0,3\n", "unknown column 'speed'"),
+    ("x,y,theta,x\n1,2,0,1\n", "column 'x' appears twice"),
+]
+
+
+@pytest.mark.parametrize("content, message", BAD_FILES)
+def test_bad_goal_files_exit_2_and_write_nothing(tmp_path, capsys, content, message):
+    goals = tmp_path / "bad.csv"
+    goals.write_text(content)
+    out = tmp_path / "out.csv"
+    assert main(["solve", str(goals), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(goals) in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_unreadable_paths_exit_2(tmp_path, capsys):
+    out = tmp_path / "out.csv"
+    assert main(["solve", str(tmp_path / "nope.csv"), "-o", str(out)]) == 2
+    assert "cannot read goals" in capsys.readouterr().err
+    assert main(["solve", str(tmp_path), "-o", str(out)]) == 2  # a directory
+    (tmp_path / "binary.csv").write_bytes(b"\xff\xfe\x00x,y")
+    assert main(["solve", str(tmp_path / "binary.csv"), "-o", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_lut_command_end_to_end_with_shards_and_merge(tmp_path, capsys):
+    out = tmp_path / "t.npz"
+    args = ["lut", "--x", "1:2:1", "--y=-1:1:1", "--theta=-0.4:0.4:0.4", "--kappa0=0",
+            "-o", str(out), "--chunk-size", "5", "--workers", "1", "--quiet"]
+    assert main(args + ["--shard", "0/2"]) == 0
+    assert "merge with" in capsys.readouterr().err and not out.exists()
+    assert main(args + ["--shard", "1/2"]) == 0
+    err = capsys.readouterr().err
+    assert "18 goals" in err and "18 valid" in err
+    table = lut.load_lut(out)
+    assert table.valid.all() and table.goals.shape == (18, 5)
+    assert main(["lut", "--x", "1:2:0", "-o", str(out)]) == 2
+    assert "step must be positive" in capsys.readouterr().err
+    assert main(["lut", "--merge", "-o", str(tmp_path / "none.npz")]) == 2

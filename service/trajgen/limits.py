@@ -38,4 +38,4 @@ STATE_COLUMNS: tuple[str, ...] = ("s", "x", "y", "theta", "kappa")
 
 # Exact solver defaults (float64): a goal is converged when max |endpoint residual| <= this.
 SOLVER_TOLERANCE = 1e-6
-SOLVER_MAX_ITERATIONS = 50
+SOLVER_MAX_ITERATIONS = 30

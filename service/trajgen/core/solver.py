@@ -59,19 +59,28 @@ MIN_STEP_SCALE = 1e-4
 ARMIJO = 1e-4
 # A spiral longer than this many times the straight distance is a loop, not an answer.
 MAX_LENGTH_RATIO = 4.0
-# Iterate until the residual is this far below the tolerance (Newton converges quadratically, so
-# this costs about one step and leaves the reported residual well clear of the tolerance).
-STOP_FACTOR = 1e-3
+# Iterate until the residual is this far below the tolerance, a margin for the independent
+# re-check in the tests (the working quadrature itself is exact to ~1e-13 where it is trusted).
+STOP_FACTOR = 0.1
 # Iteration budgets of successive passes (the last one gets whatever is left of max_iterations);
-# after each pass only the goals still improving continue, on a compacted batch.
-PASS_ITERATIONS = (8, 8, 16)
-# Converged goals are re-checked with this finer quadrature (it resolves max |kappa| sf <= 48 rad,
-# see spiral.MAX_TURN_PER_PANEL), and polished with up to POLISH_ITERATIONS Newton steps on it when
-# the working quadrature's answer is not already exact on it.
+# after each pass only the goals still improving continue, on a compacted batch. Tuned on the
+# measured distribution (most goals converge in 4-6 iterations from the first guess, a tail in 20).
+PASS_ITERATIONS = (5, 3, 3, 4, 6, 9)
+# Fallback starts get this many iterations at most: they are tried on the few goals the first guess
+# did not solve, most of which have no solution at all and would otherwise spend the full budget
+# five times over; goals a fallback rescues converge in well under this (measured).
+FALLBACK_ITERATIONS = 20
+# The working quadrature is exact to round-off when the heading turns at most this much per panel
+# (8-point Gauss-Legendre: 2.5 rad -> ~1e-15); converged goals beyond it are re-checked with a
+# finer quadrature (VERIFY_PANELS resolves max |kappa| sf <= 48 rad, see spiral.MAX_TURN_PER_PANEL)
+# and polished with up to POLISH_ITERATIONS Newton steps on it.
+EXACT_TURN_PER_PANEL = 2.5
 VERIFY_PANELS = 12
 POLISH_ITERATIONS = 8
-# Batches are padded to one of these sizes so that `solve` compiles a handful of shapes only.
-BATCH_SIZES = (256, 2048, 16384)
+# Rows are padded to a power of two up to PAD_QUANTUM, then to a multiple of PAD_QUANTUM, in
+# chunks of at most MAX_BATCH: few compiled shapes, little padding.
+PAD_QUANTUM = 1024
+MAX_BATCH = 16384
 
 
 class SolveResult(NamedTuple):
@@ -317,55 +326,67 @@ def _final_status(goal: Array, state: _NewtonState, tolerance: Array, last_pass:
     return jnp.where((status == Status.CONVERGED) & ~length_ok, Status.BAD_LENGTH, status).astype(jnp.int32)
 
 
+def guess(goal: Array, which: Array) -> Array:
+    """Initial guess number `which` (an index into GUESSES): `(5,)` -> `(3,)` z."""
+    return jax.lax.switch(which, GUESSES, goal)
+
+
 @functools.partial(jax.jit, static_argnames="panels")
-def _solve_batch(goals: Array, z0: Array, step_scale0: Array, max_iterations: Array,
+def _solve_batch(goals: Array, which: Array, z0: Array, step_scale0: Array, max_iterations: Array,
                  tolerance: Array, last_pass: Array, *, panels: int = spiral.ENDPOINT_PANELS):
-    """Newton on a batch: goals `(b, 5)`, z0 `(b, 3)`, step_scale0 `(b,)`; the rest `()`.
+    """Newton on a batch: goals `(b, 5)`, which `(b,)`, z0 `(b, 3)`, step_scale0 `(b,)`.
+
+    Rows with which >= 0 start from that initial guess, the others from z0.
+    max_iterations, tolerance, last_pass: `()`.
 
     Returns:
       z `(b, 3)`, residual `(b,)` (max abs), step_scale `(b,)`, status `(b,)`, iterations `(b,)`.
     """
 
-    def one(goal: Array, z: Array, scale: Array):
+    def one(goal: Array, start: Array, z: Array, scale: Array):
+        z = jnp.where(start >= 0, guess(goal, jnp.maximum(start, 0)), z)
         state = newton_solve(goal, z, scale, max_iterations=max_iterations, tolerance=tolerance,
                              panels=panels)
         status = _final_status(goal, state, tolerance, last_pass)
         return state.z, jnp.max(jnp.abs(state.residual)), state.step_scale, status, state.iterations
 
-    return jax.vmap(one)(goals, z0, step_scale0)
+    return jax.vmap(one)(goals, which, z0, step_scale0)
 
 
 @jax.jit
-def _guesses(goals: Array, which: Array) -> Array:
-    """Initial guess number `which` (index into GUESSES) for each goal: `(b, 5)` -> `(b, 3)`."""
-    return jax.vmap(lambda goal: jax.lax.switch(which, GUESSES, goal))(goals)
-
-
-@jax.jit
-def _verification(goals: Array, z: Array, vehicle: VehicleProfile):
-    """Fine-quadrature check: goals `(b, 5)`, z `(b, 3)` -> max |residual|, resolved, feasible `(b,)`."""
+def _curvature_checks(goals: Array, z: Array, vehicle: VehicleProfile) -> tuple[Array, Array]:
+    """goals `(b, 5)`, z `(b, 3)` -> (exact by the working quadrature, feasible), each `(b,)` bool."""
 
     def one(goal: Array, zz: Array):
         params = params_from(goal, zz)
+        turn = spiral.max_abs_curvature(params) * jnp.abs(params[4])
+        return turn <= EXACT_TURN_PER_PANEL * spiral.ENDPOINT_PANELS, spiral.is_feasible(params, vehicle)
+
+    return jax.vmap(one)(goals, z)
+
+
+@jax.jit
+def _fine_check(goals: Array, z: Array) -> tuple[Array, Array]:
+    """goals `(b, 5)`, z `(b, 3)` -> fine-quadrature max |residual| and resolved, each `(b,)`."""
+
+    def one(goal: Array, zz: Array):
         residual = endpoint_residual(goal, zz, panels=VERIFY_PANELS)
-        return (jnp.max(jnp.abs(residual)), spiral.is_resolved(params, panels=VERIFY_PANELS),
-                spiral.is_feasible(params, vehicle))
+        return jnp.max(jnp.abs(residual)), spiral.is_resolved(params_from(goal, zz), panels=VERIFY_PANELS)
 
     return jax.vmap(one)(goals, z)
 
 
 def _padded_size(n: int) -> int:
-    for size in BATCH_SIZES:
-        if n <= size:
-            return size
-    return BATCH_SIZES[-1]
+    if n <= PAD_QUANTUM:
+        return max(64, 1 << (n - 1).bit_length())
+    return -(-n // PAD_QUANTUM) * PAD_QUANTUM
 
 
 def _run_padded(fn, *arrays: np.ndarray) -> list[np.ndarray]:
-    """Apply a batched jitted fn over rows in chunks padded to BATCH_SIZES (edge rows repeated)."""
+    """Apply a batched jitted fn over rows in chunks of MAX_BATCH, padded (edge rows repeated)."""
     n = arrays[0].shape[0]
     outs: list[list[np.ndarray]] = []
-    step = BATCH_SIZES[-1]
+    step = MAX_BATCH
     for start in range(0, n, step):
         stop = min(start + step, n)
         size = _padded_size(stop - start)
@@ -404,22 +425,26 @@ def solve(
     goal_rows = as_goal_array(goals)
     n = goal_rows.shape[0]
     with jax.enable_x64(True):
-        z = np.zeros((n, 3))
-        residual = np.full(n, np.inf)
-        status = np.full(n, Status.MAX_ITERATIONS, dtype=np.int32)
-        iterations = np.zeros(n, dtype=np.int32)
-        for which in range(len(GUESSES)):
-            todo = np.flatnonzero(status != Status.CONVERGED)
-            if todo.size == 0:
-                break
-            g = goal_rows[todo]
-            (z0,) = _run_padded(lambda gg: _guesses(gg, which), g)
-            zt, rt, st, it = _newton_in_passes(g, z0, max_iterations, tolerance)
-            # Keep the best attempt per goal: a later guess only replaces a worse earlier answer.
-            better = (rt < residual[todo]) | (st == Status.CONVERGED)
-            take = todo[better]
-            z[take], residual[take], status[take] = zt[better], rt[better], st[better]
-            iterations[todo] += it
+        # First every goal from the first guess; then the goals left, from every fallback guess at
+        # once (one batch of failures x fallbacks, so a few hard goals cost a few calls, not many).
+        z, residual, status, iterations = _newton_in_passes(
+            goal_rows, np.zeros(n, np.int32), max_iterations, tolerance)
+        failed = np.flatnonzero(status != Status.CONVERGED)
+        if failed.size and len(GUESSES) > 1:
+            fallbacks = np.arange(1, len(GUESSES), dtype=np.int32)
+            rows = np.repeat(failed, len(fallbacks))
+            which = np.tile(fallbacks, failed.size)
+            zf, rf, sf, itf = _newton_in_passes(goal_rows[rows], which,
+                                                min(max_iterations, FALLBACK_ITERATIONS), tolerance)
+            iterations[failed] += itf.reshape(failed.size, -1).sum(1)
+            # per goal: the first fallback (in GUESSES order) that converged, else the smallest residual
+            conv = (sf == Status.CONVERGED).reshape(failed.size, -1)
+            pick = np.where(conv.any(1), conv.argmax(1), rf.reshape(failed.size, -1).argmin(1))
+            chosen = np.arange(failed.size) * len(fallbacks) + pick
+            better = conv.any(1) | (rf[chosen] < residual[failed])
+            take = failed[better]
+            z[take], residual[take], status[take] = (zf[chosen[better]], rf[chosen[better]],
+                                                     sf[chosen[better]])
         feasible = _verify(goal_rows, z, residual, status, iterations, tolerance, vehicle)
         params = np.column_stack([goal_rows[:, 3], z[:, 0], z[:, 1], goal_rows[:, 4], z[:, 2]])
         converged = status == Status.CONVERGED
@@ -427,18 +452,25 @@ def solve(
                        converged & feasible)
 
 
-def _newton_in_passes(goals: np.ndarray, z0: np.ndarray, max_iterations: int, tolerance: float,
+def _newton_in_passes(goals: np.ndarray, start: np.ndarray, max_iterations: int, tolerance: float,
                       *, panels: int = spiral.ENDPOINT_PANELS):
     """Run Newton in passes of PASS_ITERATIONS, each continuing only the goals still iterating.
 
     A vmapped while loop runs until its slowest goal stops, so one long pass would make every goal
     of a batch pay for the hardest one; compacting between passes keeps the cost near the mean.
 
+    Args:
+      goals: `(n, 5)`.
+      start: `(n,)` int32 index into GUESSES per goal, or `(n, 3)` starting iterates z.
     Returns:
       z `(n, 3)`, residual `(n,)`, status `(n,)`, iterations `(n,)` numpy arrays.
     """
     n = goals.shape[0]
-    z, scale = z0.copy(), np.ones(n)
+    if start.ndim == 1:
+        which, z = start, np.zeros((n, 3))
+    else:
+        which, z = np.full(n, -1, np.int32), start.copy()
+    scale = np.ones(n)
     residual = np.full(n, np.inf)
     status = np.full(n, Status.MAX_ITERATIONS, dtype=np.int32)
     iterations = np.zeros(n, dtype=np.int32)
@@ -449,9 +481,10 @@ def _newton_in_passes(goals: np.ndarray, z0: np.ndarray, max_iterations: int, to
         budget = min(next(budgets, left), left)
         last = budget == left
         za, ra, sa, st, it = _run_padded(
-            lambda g, zz, sc: _solve_batch(g, zz, sc, budget, tolerance, last, panels=panels),
-            goals[active], z[active], scale[active])
+            lambda g, w, zz, sc: _solve_batch(g, w, zz, sc, budget, tolerance, last, panels=panels),
+            goals[active], which[active], z[active], scale[active])
         z[active], residual[active], scale[active], status[active] = za, ra, sa, st
+        which[active] = -1  # later passes continue from z
         iterations[active] += it
         active = active[st == Status.MAX_ITERATIONS]
     return z, residual, status, iterations
@@ -459,12 +492,13 @@ def _newton_in_passes(goals: np.ndarray, z0: np.ndarray, max_iterations: int, to
 
 def _verify(goals: np.ndarray, z: np.ndarray, residual: np.ndarray, status: np.ndarray,
             iterations: np.ndarray, tolerance: float, vehicle: VehicleProfile) -> np.ndarray:
-    """Re-check converged goals with the fine quadrature, in place; polish or reject them.
+    """Vouch for converged goals, in place: re-check, polish or reject the ones that need it.
 
-    The working quadrature (ENDPOINT_PANELS) is exact to ~1e-9 m for ordinary spirals, but long
-    looping or wildly curling ones can alias; the fine one (VERIFY_PANELS) must agree and must
-    resolve the spiral. Goals whose fine residual is not yet far below the tolerance get a few
-    Newton steps with the fine quadrature; the residual reported is always the fine one.
+    The working quadrature (ENDPOINT_PANELS) is exact to round-off while the heading turns at most
+    EXACT_TURN_PER_PANEL per panel, which covers ordinary spirals. Longer, looping or wildly curling
+    ones can alias: those are re-checked with the fine quadrature (VERIFY_PANELS), which must
+    resolve them, polished with a few fine Newton steps when not exact on it, and then report the
+    fine residual.
 
     Returns:
       `(n,)` bool feasible (meaningful where converged).
@@ -473,20 +507,21 @@ def _verify(goals: np.ndarray, z: np.ndarray, residual: np.ndarray, status: np.n
     ok = np.flatnonzero(status == Status.CONVERGED)
     if ok.size == 0:
         return feasible
-
-    def check(rows: np.ndarray):
-        return _run_padded(lambda g, zz: _verification(g, zz, vehicle), goals[rows], z[rows])
-
-    fine, resolved, feas = check(ok)
-    polish = ok[fine > tolerance * STOP_FACTOR]
+    exact, feasible[ok] = _run_padded(lambda g, zz: _curvature_checks(g, zz, vehicle), goals[ok], z[ok])
+    check = ok[~exact]
+    if check.size == 0:
+        return feasible
+    fine, _ = _run_padded(_fine_check, goals[check], z[check])
+    polish = check[fine > tolerance * STOP_FACTOR]
     if polish.size:
         zp, _, sp, ip = _newton_in_passes(goals[polish], z[polish], POLISH_ITERATIONS, tolerance,
                                           panels=VERIFY_PANELS)
         z[polish], status[polish] = zp, sp
         iterations[polish] += ip
-        fine, resolved, feas = check(ok)
-    residual[ok] = fine
-    status[ok] = np.where(fine > tolerance, Status.MAX_ITERATIONS, status[ok])
-    status[ok] = np.where(resolved, status[ok], Status.UNRESOLVED)
-    feasible[ok] = feas
+        (feasible[polish],) = _run_padded(lambda g, zz: _curvature_checks(g, zz, vehicle)[1],
+                                          goals[polish], z[polish])
+    fine, resolved = _run_padded(_fine_check, goals[check], z[check])
+    residual[check] = fine
+    status[check] = np.where(fine > tolerance, Status.MAX_ITERATIONS, status[check])
+    status[check] = np.where(resolved, status[check], Status.UNRESOLVED)
     return feasible

@@ -229,12 +229,12 @@ def _check_tensors(
         a = tensors[name]
         if a.shape != shape:
             raise ModelFileError(f"{path}: tensor {name!r} has shape {a.shape}, the config needs {shape}")
+        if a.dtype.name not in WEIGHT_DTYPES:
+            raise ModelFileError(f"{path}: tensor {name!r} has dtype {a.dtype.name}, expected one of "
+                                 f"{WEIGHT_DTYPES}")
         if listed[name] != (a.shape, a.dtype.name):
             raise ModelFileError(
                 f"{path.parent / MODEL_FILE}: tensor {name!r} is listed as shape {listed[name][0]} "
                 f"{listed[name][1]}, the weights file has {a.shape} {a.dtype.name}")
-        if a.dtype.name not in WEIGHT_DTYPES:
-            raise ModelFileError(f"{path}: tensor {name!r} has dtype {a.dtype.name}, expected one of "
-                                 f"{WEIGHT_DTYPES}")
         if not np.all(np.isfinite(a)):
             raise ModelFileError(f"{path}: tensor {name!r} has non-finite values")

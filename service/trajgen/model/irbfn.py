@@ -1,4 +1,4 @@
-"""The interpolating radial basis function network (IRBFN): config, pure init/apply functions, NNX wrapper."""
+"""The interpolating RBF network (IRBFN): config, pure init/apply functions and an NNX wrapper."""
 
 from __future__ import annotations
 
@@ -111,13 +111,13 @@ class IRBFNConfig:
         """
         set_ = functools.partial(object.__setattr__, self)
         for key in _STR_TUPLE_FIELDS:
-            set_(key, _coerce_tuple(key, getattr(self, key), str))
+            set_(key, _coerce_tuple(key, getattr(self, key), _as_str))
         for key in _INT_TUPLE_FIELDS:
             set_(key, _coerce_tuple(key, getattr(self, key), operator.index))
         for key in _INT_FIELDS:
             set_(key, _coerce_scalar(key, getattr(self, key), operator.index))
         for key in _STR_FIELDS:
-            set_(key, _coerce_scalar(key, getattr(self, key), str))
+            set_(key, _coerce_scalar(key, getattr(self, key), _as_str))
         for key in _FLOAT_TUPLE_FIELDS:
             if getattr(self, key) is not None:
                 set_(key, _coerce_tuple(key, getattr(self, key), float))
@@ -197,14 +197,22 @@ class IRBFNConfig:
             raise ModelFileError(f"model config key {exc}") from exc
 
 
+def _as_str(value: Any) -> str:
+    if not isinstance(value, str):
+        raise TypeError(f"not a string: {value!r}")
+    return value
+
+
 def _coerce_scalar(key: str, value: Any, kind: Any) -> Any:
+    """kind(value), or a ValueError naming the field."""
     try:
         return kind(value)
     except (TypeError, ValueError) as exc:
-        raise _config_error(key, f"expected {getattr(kind, '__name__', kind)}, got {value!r}") from exc
+        raise _config_error(key, f"invalid value {value!r} ({exc})") from exc
 
 
 def _coerce_tuple(key: str, value: Any, kind: Any) -> tuple:
+    """A tuple of kind(v) for a sequence value, or a ValueError naming the field."""
     if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
         raise _config_error(key, f"expected a sequence, got {value!r}")
     return tuple(_coerce_scalar(key, v, kind) for v in value)

@@ -5,13 +5,13 @@ from __future__ import annotations
 import csv
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from trajgen.errors import InputFileError
+from trajgen.fileio import atomic_writer
 from trajgen.limits import GOAL_COLUMNS, MIN_GOAL_COLUMNS
 
 REQUIRED_GOAL_COLUMNS = GOAL_COLUMNS[:MIN_GOAL_COLUMNS]
@@ -93,19 +93,11 @@ def write_csv_atomic(path: str | os.PathLike[str], header: Sequence[str],
 
     Floats are written with `repr` precision so that a round trip is exact.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(header)
-            for row in rows:
-                writer.writerow([_format(v) for v in row])
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_writer(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        for row in rows:
+            writer.writerow([_format(v) for v in row])
 
 
 def _format(value: object) -> str:

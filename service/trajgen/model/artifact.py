@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -16,6 +15,7 @@ import safetensors
 import safetensors.numpy
 
 from trajgen.errors import ModelFileError
+from trajgen.fileio import atomic_write_bytes
 from trajgen.model.irbfn import IRBFNConfig, Params, flatten_params, param_shapes, unflatten_params
 
 # The two files of a model directory and the format tag of the description file.
@@ -73,23 +73,9 @@ def save_model(
     text = json.dumps(description, indent=2, allow_nan=False) + "\n"  # raises before any write
     path = Path(directory)
     path.mkdir(parents=True, exist_ok=True)
-    _write_atomic(path / WEIGHTS_FILE, weights)
-    _write_atomic(path / MODEL_FILE, text.encode())
+    atomic_write_bytes(path / WEIGHTS_FILE, weights)
+    atomic_write_bytes(path / MODEL_FILE, text.encode())
     _fsync_directory(path)
-
-
-def _write_atomic(target: Path, data: bytes) -> None:
-    """Writes `data` to a temporary file next to `target`, syncs it and renames it over `target`."""
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _fsync_directory(path: Path) -> None:

@@ -618,6 +618,23 @@ def features_sparse(params: Params, config: IRBFNConfig, x: Array) -> SparseFeat
     """
     _check_params(params, config)
     x2, lead = _as_rows(config, x)
+    regions, gamma = neighbour_regions(config, x2)
+    xn = normalise_inputs(config, x2)
+    phi = kernel_features(params, config, regions, xn[:, None, :])
+    p, k = config.num_neighbours, config.centres_per_region
+    return SparseFeatures(regions.reshape(*lead, p), gamma.reshape(*lead, p), phi.reshape(*lead, p, k))
+
+
+def neighbour_regions(config: IRBFNConfig, x: Array) -> tuple[Array, Array]:
+    """The P regions nearest to each input and their indicators (see `features_sparse`).
+
+    Args:
+      config: the architecture.
+      x: `(n, D)` raw inputs.
+    Returns:
+      regions `(n, P)` int32 and gamma `(n, P)`.
+    """
+    x2 = jnp.asarray(x)
     n, p = x2.shape[0], config.num_neighbours
     offsets = _neighbour_offsets(config)  # (P, d)
     strides = _region_strides(config)
@@ -633,15 +650,27 @@ def features_sparse(params: Params, config: IRBFNConfig, x: Array) -> SparseFeat
         lows, highs = (jnp.asarray(b, x2.dtype) for b in _cell_bounds(config, j))
         gamma = gamma * _interval_weight(x2[:, dim, None], lows[cell], highs[cell], config.zeta[j])
         regions = regions + cell * int(strides[j])
-    xn = normalise_inputs(config, x2)
+    return regions, gamma
+
+
+def kernel_features(params: Params, config: IRBFNConfig, regions: Array, xn: Array) -> Array:
+    """Kernel values rho(z) of the given regions' K centres at normalised inputs.
+
+    Args:
+      params: see `param_shapes`.
+      config: the architecture.
+      regions: `(...)` int region indices.
+      xn: `(..., D)` normalised inputs whose leading shape broadcasts against `regions` (for
+        example regions `(n, P)` with xn `(n, 1, D)`, or regions `(B, 1)` with xn `(B, M, D)`).
+    Returns:
+      `(..., K)` over the broadcast leading shape.
+    """
     z2 = 0.0
     for d in range(config.num_inputs):
-        centre = params["centres"][d].at[regions].get(mode="promise_in_bounds")  # (n, P, K)
+        centre = params["centres"][d].at[regions].get(mode="promise_in_bounds")  # (..., K)
         log_width = params["log_widths"][d].at[regions].get(mode="promise_in_bounds")
-        z2 = z2 + jnp.square((xn[:, d, None, None] - centre) * jnp.exp(-log_width))
-    phi = _fusion_boundary(_rho(config.kernel, z2))
-    k = config.centres_per_region
-    return SparseFeatures(regions.reshape(*lead, p), gamma.reshape(*lead, p), phi.reshape(*lead, p, k))
+        z2 = z2 + jnp.square((xn[..., d, None] - centre) * jnp.exp(-log_width))
+    return _fusion_boundary(_rho(config.kernel, z2))
 
 
 def apply_sparse(params: Params, config: IRBFNConfig, x: Array) -> Array:

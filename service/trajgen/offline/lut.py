@@ -17,7 +17,6 @@ import json
 import multiprocessing
 import os
 import platform
-import tempfile
 import time
 import zipfile
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from trajgen.errors import InputFileError, InvalidRequest
+from trajgen.fileio import atomic_write_bytes, atomic_writer
 from trajgen.limits import DEFAULT_VEHICLE, SOLVER_MAX_ITERATIONS, SOLVER_TOLERANCE, VehicleProfile
 from trajgen.offline.grid import GoalGrid, grid_from_specs
 
@@ -108,29 +108,12 @@ def _prepare_parts(parts: Path, manifest: dict[str, object]) -> None:
                 f"{parts} holds chunks of a different grid or solver setting; remove it or choose "
                 f"another output", field="parts")
         return
-    _write_atomic(path, json.dumps(manifest, indent=2).encode())
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, json.dumps(manifest, indent=2).encode())
 
 
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_writer(path) as handle:
+        np.savez(handle, **arrays)
 
 
 def _chunk_is_complete(path: Path, expected_goals: np.ndarray) -> bool:
@@ -313,7 +296,7 @@ def merge_lut(parts: Path, output: Path, *, build_seconds: float | None = None,
     }
     output.parent.mkdir(parents=True, exist_ok=True)
     _save_npz_atomic(output, {**arrays, "meta": np.array(json.dumps(meta))})
-    _write_atomic(output.with_suffix(".json"), json.dumps(meta, indent=2).encode())
+    atomic_write_bytes(output.with_suffix(".json"), json.dumps(meta, indent=2).encode())
     if not keep_parts:
         for c in range(chunk_count(grid, chunk_size)):
             _chunk_path(parts, c).unlink()

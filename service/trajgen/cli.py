@@ -86,6 +86,35 @@ def _print_lut_counts(meta: dict, output: Path) -> None:
           f"infeasible -> {output}", file=sys.stderr)
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from trajgen.offline import train
+
+    config = train.default_train_config(epochs=args.epochs, seed=args.seed,
+                                        centres_per_region=args.centres)
+    result = train.train(args.lut, args.output, config, workdir=args.workdir,
+                         progress=not args.quiet)
+    last = result.log[-1]
+    print(f"train: {result.seconds:.0f} s, {last['stage']} epoch {last['epoch']}: train MSE "
+          f"{last['train_mse']:.3e}, validation MSE {last['val_mse']:.3e} -> {args.output}",
+          file=sys.stderr)
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from trajgen.model.artifact import bundled_model_dir, load_model
+    from trajgen.offline.evaluate import evaluate
+
+    model_dir = args.model or bundled_model_dir()
+    config, params, metadata = load_model(model_dir)
+    report = evaluate(config, params, metadata, args.output, lut_path=args.lut,
+                      set_w_size=args.set_w, seed=args.seed)
+    p, w = report["set_p"]["mean"], report["set_w"]["mean"]
+    print(f"evaluate {model_dir}: set P mean |error| x {p['x']:.4f} m, y {p['y']:.4f} m, theta "
+          f"{p['theta']:.4f} rad; set W x {w['x']:.4f} m, y {w['y']:.4f} m, theta "
+          f"{w['theta']:.4f} rad -> {args.output}/report.md", file=sys.stderr)
+    return 0
+
+
 def _not_yet(issue: int, what: str):
     def run(args: argparse.Namespace) -> int:
         print(f"trajgen {args.command}: not implemented yet ({what}; tracked in issue #{issue})",
@@ -161,13 +190,34 @@ def build_parser() -> argparse.ArgumentParser:
     _add_solver_options(p)
     p.set_defaults(run=_cmd_lut)
 
-    p = sub.add_parser("train", help="train an IRBFN on a look-up table",
-                       description="Train the IRBFN on a LUT built by `trajgen lut`.")
-    p.set_defaults(run=_not_yet(3, "IRBFN training"))
+    p = sub.add_parser(
+        "train", help="train an IRBFN on a look-up table",
+        description="Train the IRBFN on a LUT built by `trajgen lut`: centres on the data, "
+                    "per-region least squares for the heads, then optional Adam epochs. Checkpoints "
+                    "and logs (train_log.csv, loss.png) go to the work directory; rerunning the "
+                    "same command resumes. The defaults reproduce the bundled model.")
+    p.add_argument("--lut", type=Path, default=Path("data/lut-paper.npz"),
+                   help="LUT file (default %(default)s)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="model directory to write")
+    p.add_argument("--workdir", type=Path, help="checkpoints and logs (default OUTPUT.work)")
+    p.add_argument("--epochs", type=int, default=None, help="Adam epochs after least squares")
+    p.add_argument("--centres", type=int, default=None, help="kernel centres per region")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(run=_cmd_train)
 
-    p = sub.add_parser("evaluate", help="evaluate a model against the paper's tables",
-                       description="Reproduce the paper's Table II and Fig. 3 with a model.")
-    p.set_defaults(run=_not_yet(3, "evaluation"))
+    p = sub.add_parser(
+        "evaluate", help="evaluate a model against the paper's tables",
+        description="Reproduce the paper's Table II (set P), a wide random set W, the paper's "
+                    "bound and Fig. 3 with a model; writes report.json, report.md and PNGs.")
+    p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    p.add_argument("-o", "--output", type=Path, default=Path("artifacts/evaluation"),
+                   help="report directory (default %(default)s)")
+    p.add_argument("--lut", type=Path, default=Path("data/lut-paper.npz"),
+                   help="training LUT for the bound (skipped if missing; default %(default)s)")
+    p.add_argument("--set-w", type=int, default=5000, help="size of set W (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of set W (default %(default)s)")
+    p.set_defaults(run=_cmd_evaluate)
 
     p = sub.add_parser("bench", help="run the benchmarks in bench/",
                        description="Run a benchmark and write its figures to docs/benchmarks.md.")

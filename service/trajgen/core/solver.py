@@ -70,6 +70,10 @@ PASS_ITERATIONS = (5, 3, 3, 4, 6, 9)
 # did not solve, most of which have no solution at all and would otherwise spend the full budget
 # five times over; goals a fallback rescues converge in well under this (measured).
 FALLBACK_ITERATIONS = 20
+# Converged goals whose spiral is longer than this many times the straight distance are retried
+# from the fallback guesses too: about half of them have a shorter solution (measured on the
+# paper's grid), and the shortest is what a planner wants and what keeps a LUT on one branch.
+RETRY_LENGTH_RATIO = 2.0
 # The working quadrature is exact to round-off when the heading turns at most this much per panel
 # (8-point Gauss-Legendre: 2.5 rad -> ~1e-15); converged goals beyond it are re-checked with a
 # finer quadrature (VERIFY_PANELS resolves max |kappa| sf <= 48 rad, see spiral.MAX_TURN_PER_PANEL)
@@ -425,31 +429,48 @@ def solve(
     goal_rows = as_goal_array(goals)
     n = goal_rows.shape[0]
     with jax.enable_x64(True):
-        # First every goal from the first guess; then the goals left, from every fallback guess at
-        # once (one batch of failures x fallbacks, so a few hard goals cost a few calls, not many).
+        # First every goal from the first guess; then, from every fallback guess at once (one
+        # batch of goals x fallbacks), the goals that failed and those whose answer is a long
+        # spiral (a loop may hide a shorter solution). Each goal keeps its shortest solution.
         z, residual, status, iterations = _newton_in_passes(
             goal_rows, np.zeros(n, np.int32), max_iterations, tolerance)
-        failed = np.flatnonzero(status != Status.CONVERGED)
-        if failed.size and len(GUESSES) > 1:
-            fallbacks = np.arange(1, len(GUESSES), dtype=np.int32)
-            rows = np.repeat(failed, len(fallbacks))
-            which = np.tile(fallbacks, failed.size)
-            zf, rf, sf, itf = _newton_in_passes(goal_rows[rows], which,
-                                                min(max_iterations, FALLBACK_ITERATIONS), tolerance)
-            iterations[failed] += itf.reshape(failed.size, -1).sum(1)
-            # per goal: the first fallback (in GUESSES order) that converged, else the smallest residual
-            conv = (sf == Status.CONVERGED).reshape(failed.size, -1)
-            pick = np.where(conv.any(1), conv.argmax(1), rf.reshape(failed.size, -1).argmin(1))
-            chosen = np.arange(failed.size) * len(fallbacks) + pick
-            better = conv.any(1) | (rf[chosen] < residual[failed])
-            take = failed[better]
-            z[take], residual[take], status[take] = (zf[chosen[better]], rf[chosen[better]],
-                                                     sf[chosen[better]])
+        converged = status == Status.CONVERGED
+        long = converged & (z[:, 2] > RETRY_LENGTH_RATIO * np.hypot(goal_rows[:, 0], goal_rows[:, 1]))
+        retry = np.flatnonzero(~converged | long)
+        if retry.size and len(GUESSES) > 1:
+            _try_fallbacks(goal_rows, retry, z, residual, status, iterations,
+                           min(max_iterations, FALLBACK_ITERATIONS), tolerance)
         feasible = _verify(goal_rows, z, residual, status, iterations, tolerance, vehicle)
         params = np.column_stack([goal_rows[:, 3], z[:, 0], z[:, 1], goal_rows[:, 4], z[:, 2]])
         converged = status == Status.CONVERGED
     return SolveResult(params, residual, status.astype(np.int8), iterations, converged,
                        converged & feasible)
+
+
+def _try_fallbacks(goals: np.ndarray, retry: np.ndarray, z: np.ndarray, residual: np.ndarray,
+                   status: np.ndarray, iterations: np.ndarray, max_iterations: int,
+                   tolerance: float) -> None:
+    """Solve `retry` goals from every fallback guess; keep, in place, each goal's best answer.
+
+    Best: the shortest converged spiral among the current answer and the fallbacks' (so the
+    solution map stays on one branch, the one a planner wants); where none converged, the smallest
+    residual.
+    """
+    fallbacks = np.arange(1, len(GUESSES), dtype=np.int32)
+    rows = np.repeat(retry, len(fallbacks))
+    zf, rf, sf, itf = _newton_in_passes(goals[rows], np.tile(fallbacks, retry.size), max_iterations,
+                                        tolerance)
+    shape = (retry.size, len(fallbacks))
+    iterations[retry] += itf.reshape(shape).sum(1)
+    conv = (sf == Status.CONVERGED).reshape(shape)
+    length = np.where(conv, zf[:, 2].reshape(shape), np.inf)
+    current = np.where(status[retry] == Status.CONVERGED, z[retry, 2], np.inf)
+    pick = np.where(conv.any(1), length.argmin(1), rf.reshape(shape).argmin(1))
+    chosen = np.arange(retry.size) * len(fallbacks) + pick
+    better = np.where(conv.any(1), length.min(1) < current * (1 - 1e-9),
+                      np.isinf(current) & (rf[chosen] < residual[retry]))
+    take = retry[better]
+    z[take], residual[take], status[take] = zf[chosen[better]], rf[chosen[better]], sf[chosen[better]]
 
 
 def _newton_in_passes(goals: np.ndarray, start: np.ndarray, max_iterations: int, tolerance: float,

@@ -92,6 +92,15 @@ def _fsync_directory(path: Path) -> None:
         os.close(fd)
 
 
+# The trained model that ships inside the package (written by `make model`, see docs/accuracy.md).
+BUNDLED_MODEL_NAME = "default"
+
+
+def bundled_model_dir() -> Path:
+    """The directory of the model that ships with the package."""
+    return Path(__file__).resolve().parent.parent / "models" / BUNDLED_MODEL_NAME
+
+
 def load_model(directory: str | os.PathLike[str]) -> tuple[IRBFNConfig, Params, dict[str, Any]]:
     """Reads and checks a model directory written by `save_model`.
 

@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test bench lut clean
+.PHONY: install serve test bench lut model evaluate clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,7 +27,18 @@ bench: $(STAMP)
 
 # The paper's full look-up table (about 4.0 M goals); resumable, progress on stderr.
 lut: $(STAMP)
+	$(VENV)/bin/trajgen lut -o data/lut-paper.npz --keep-parts
+
+# The bundled model: train on the LUT with the default recipe, then evaluate it (docs/accuracy.md).
+model: $(STAMP) data/lut-paper.npz
+	$(VENV)/bin/trajgen train --lut data/lut-paper.npz -o service/trajgen/models/default
+	$(VENV)/bin/trajgen evaluate --lut data/lut-paper.npz -o artifacts/evaluation
+
+data/lut-paper.npz: | $(STAMP)
 	$(VENV)/bin/trajgen lut -o data/lut-paper.npz
+
+evaluate: $(STAMP)
+	$(VENV)/bin/trajgen evaluate -o artifacts/evaluation
 
 clean:
 	rm -rf $(VENV) .pytest_cache build dist service/*.egg-info

@@ -63,6 +63,9 @@ class TrainConfig:
       validation_fraction: share of rows held out.
       seed: for the split, centre sampling and batch order.
       ridge: Tikhonov term of the normal equations, relative to their mean diagonal.
+      length_weight_power: rows are weighted by (arc_length / mean arc_length) ** this in the
+        least-squares stage: a curvature error moves the endpoint about sf^2 times as far, so long
+        trajectories need more accurate outputs for the same endpoint accuracy (0 = plain MSE).
       epochs: Adam epochs after the least-squares stage (0 = least squares only).
       learning_rate, batch_size: Adam's (the paper's 1e-3 and 2000).
       micro_batch: rows per gradient micro-batch inside a step (cache-friendly on CPU).
@@ -73,6 +76,7 @@ class TrainConfig:
     validation_fraction: float = 0.02
     seed: int = 0
     ridge: float = 1e-7
+    length_weight_power: float = 0.0
     epochs: int = 0
     learning_rate: float = 1e-3
     batch_size: int = 2000
@@ -201,12 +205,13 @@ def _normal_equations(params: irbfn.Params, model: irbfn.IRBFNConfig, regions: j
 
 
 def fit_heads(params: irbfn.Params, model: irbfn.IRBFNConfig, x: np.ndarray, y: np.ndarray, *,
-              ridge: float, progress: bool = True) -> irbfn.Params:
+              ridge: float, row_weight: np.ndarray | None = None,
+              progress: bool = True) -> irbfn.Params:
     """Solve every region's head by weighted least squares (centres and widths stay fixed).
 
     Args:
       params: with centres and widths set; model: per_region head.
-      x: `(n, D)` raw inputs; y: `(n, O)` raw targets.
+      x: `(n, D)` raw inputs; y: `(n, O)` raw targets; row_weight: optional `(n,)` weights.
     Returns:
       params with new "weights" `(R, K, O)` and "bias" `(R, O)`.
     """
@@ -215,6 +220,8 @@ def fit_heads(params: irbfn.Params, model: irbfn.IRBFNConfig, x: np.ndarray, y: 
     if model.head != "per_region":
         raise InvalidRequest("the least-squares stage needs head = 'per_region'", field="head")
     point, gamma, starts = region_point_lists(model, x)
+    if row_weight is not None:
+        gamma = gamma * row_weight[point]
     xn = (x - np.asarray(model.input_mean)) / np.asarray(model.input_scale)
     yn = (y - np.asarray(model.output_mean)) / np.asarray(model.output_scale)
     params64 = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
@@ -243,6 +250,14 @@ def fit_heads(params: irbfn.Params, model: irbfn.IRBFNConfig, x: np.ndarray, y: 
         solution = np.linalg.solve(gram, rhs)  # (b, K+1, O)
         weights[block], bias[block] = solution[:, :k], solution[:, k]
     return {**params, "weights": jnp.asarray(weights), "bias": jnp.asarray(bias)}
+
+
+def length_weights(model: irbfn.IRBFNConfig, y: np.ndarray, power: float) -> np.ndarray | None:
+    """`(n,)` row weights (sf / mean sf) ** power, or None for power 0. y: `(n, O)` raw targets."""
+    if power == 0 or "arc_length" not in model.output_names:
+        return None
+    sf = y[:, model.output_names.index("arc_length")]
+    return (sf / sf.mean()) ** power
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,6 +422,7 @@ def train(lut_path: Path, output: Path | None, config: TrainConfig = TrainConfig
     if state is None:
         params = irbfn.init_params(model, key, inputs=data.x_train)
         params = fit_heads(params, model, data.x_train, data.y_train, ridge=config.ridge,
+                           row_weight=length_weights(model, data.y_train, config.length_weight_power),
                            progress=progress)
         log = [{"stage": "lstsq", "epoch": 0,
                 "train_mse": mse(params, model, data.x_train, data.y_train),

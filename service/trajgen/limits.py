@@ -39,3 +39,11 @@ STATE_COLUMNS: tuple[str, ...] = ("s", "x", "y", "theta", "kappa")
 # Exact solver defaults (float64): a goal is converged when max |endpoint residual| <= this.
 SOLVER_TOLERANCE = 1e-6
 SOLVER_MAX_ITERATIONS = 30
+
+# Serving: a planned trajectory is "converged" when its endpoint is this close to the goal (m, rad).
+SERVING_TOLERANCE = 1e-3
+# Per-request limits of the planner (and so of both transports).
+MAX_NUM_SAMPLES = 1000
+MAX_REFINE_STEPS = 10
+# Row counts the planner compiles for (ahead of time at start-up); larger requests are split.
+BUCKET_SIZES: tuple[int, ...] = (1, 8, 64, 512, 4096)

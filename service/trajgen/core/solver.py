@@ -315,6 +315,22 @@ def newton_solve(
     return jax.lax.while_loop(running, body, state)
 
 
+def newton_refine(goal: Array, z0: Array, steps: int) -> Array:
+    """`steps` damped Newton iterations from z0, unrolled (differentiable, for refinement in jit).
+
+    Args:
+      goal: `(5,)`; z0: `(3,)`; steps: static count.
+    Returns:
+      `(3,)` z after the steps (an iteration that cannot improve leaves z as it is).
+    """
+    residual, jac = residual_and_jacobian(goal, z0)
+    state = _NewtonState(z0, residual, jac, jnp.ones((), z0.dtype), jnp.asarray(_RUNNING, jnp.int32),
+                         jnp.zeros((), jnp.int32))
+    for _ in range(steps):
+        state = newton_step(goal, state, panels=spiral.ENDPOINT_PANELS)
+    return state.z
+
+
 def _final_status(goal: Array, state: _NewtonState, tolerance: Array, last_pass: Array) -> Array:
     """Map the loop's end state to a `Status`: converged iff within tolerance and length bounds.
 

@@ -36,7 +36,9 @@ from trajgen.errors import InvalidRequest
 from trajgen.fileio import atomic_write_bytes, atomic_writer
 from trajgen.limits import GOAL_COLUMNS, PARAM_COLUMNS
 from trajgen.model import irbfn
+from trajgen.core import spiral
 from trajgen.model.artifact import save_model
+from trajgen.model.predict import predict_params
 from trajgen.offline.lut import load_lut
 
 # Training points are grouped per region for the least-squares stage; blocks of this many regions
@@ -69,6 +71,8 @@ class TrainConfig:
       epochs: Adam epochs after the least-squares stage (0 = least squares only).
       learning_rate, batch_size: Adam's (the paper's 1e-3 and 2000).
       micro_batch: rows per gradient micro-batch inside a step (cache-friendly on CPU).
+      loss: Adam's objective, "mse" (normalised outputs) or "endpoint" (endpoint error of the
+        integrated spiral).
     """
 
     model: irbfn.IRBFNConfig = irbfn.IRBFNConfig()
@@ -77,6 +81,7 @@ class TrainConfig:
     seed: int = 0
     ridge: float = 1e-7
     length_weight_power: float = 0.0
+    loss: str = "mse"
     epochs: int = 0
     learning_rate: float = 1e-3
     batch_size: int = 2000
@@ -95,6 +100,8 @@ class TrainConfig:
         if self.batch_size < 1 or self.micro_batch < 1 or self.batch_size % self.micro_batch:
             raise InvalidRequest("batch_size must be a positive multiple of micro_batch",
                                  field="batch_size")
+        if self.loss not in ("mse", "endpoint"):
+            raise InvalidRequest("loss must be 'mse' or 'endpoint'", field="loss")
         if not (self.learning_rate > 0 and self.ridge >= 0):
             raise InvalidRequest("learning_rate must be > 0 and ridge >= 0", field="learning_rate")
 
@@ -288,15 +295,29 @@ def mse(params: irbfn.Params, model: irbfn.IRBFNConfig, x: np.ndarray, y: np.nda
     return total / (len(x) * model.num_outputs)
 
 
+def _endpoint_loss(params: irbfn.Params, model: irbfn.IRBFNConfig, x: jax.Array) -> jax.Array:
+    """Mean squared endpoint error (m^2, rad^2) of the predicted spirals: the task's own measure."""
+    goals = jnp.zeros((x.shape[0], len(GOAL_COLUMNS)), x.dtype)
+    for i, name in enumerate(model.input_names):
+        goals = goals.at[:, GOAL_COLUMNS.index(name)].set(x[:, i])
+    predicted = predict_params(model, params, goals)
+    poses = jax.vmap(spiral.endpoint)(predicted)
+    return jnp.mean(jnp.sum((poses - goals[:, :3]) ** 2, axis=-1))
+
+
 def make_train_step(model: irbfn.IRBFNConfig, optimizer: optax.GradientTransformation,
-                    micro_batch: int):
+                    micro_batch: int, loss: str = "mse"):
     """A jitted `(params, opt_state, x (B, D), y (B, O)) -> (params, opt_state, loss)`.
 
     The batch is split into micro-batches of `micro_batch` rows whose gradients are averaged
-    (same result as one big batch, but the working set stays in cache on a CPU).
+    (same result as one big batch, but the working set stays in cache on a CPU). `loss` is "mse"
+    (normalised outputs, the paper's) or "endpoint" (integrate the predicted spiral and penalise
+    its endpoint error: differentiable trajectory generation used for training itself).
     """
 
     def loss_fn(params, x, y):
+        if loss == "endpoint":
+            return _endpoint_loss(params, model, x)
         err = _predict_normalised(params, model, x) - irbfn.normalise_outputs(model, y)
         return jnp.mean(err**2)
 
@@ -444,7 +465,7 @@ def train(lut_path: Path, output: Path | None, config: TrainConfig = TrainConfig
             print(f"train: resuming from {workdir} after epoch {epoch}")
     write_log(workdir, log)
 
-    step = make_train_step(model, optimizer, config.micro_batch)
+    step = make_train_step(model, optimizer, config.micro_batch, config.loss)
     steps_per_epoch = len(data.x_train) // config.batch_size
     x32, y32 = data.x_train.astype(np.float32), data.y_train.astype(np.float32)
     while epoch < config.epochs:

@@ -1,0 +1,784 @@
+"""Micro-batcher: a bounded, deadline-aware queue of goal rows in front of one device thread."""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import dataclasses
+import enum
+import math
+import numbers
+import threading
+import time
+from collections.abc import Callable, Hashable, Mapping
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from trajgen.errors import DeadlineExceeded, InvalidRequest, NotReady, Overloaded, TrajgenError
+from trajgen.limits import GOAL_COLUMNS
+
+# Goal rows are (x, y, theta, kappa0, kappa_f): the batcher only ever sees full rows.
+GOAL_WIDTH = len(GOAL_COLUMNS)
+# Bounds of the retry_after_s hint on Overloaded: at least a millisecond (a zero hint invites a
+# busy retry loop), at most five seconds (beyond that the estimate is a guess and the client should
+# back off on its own schedule).
+RETRY_AFTER_MIN_S = 0.001
+RETRY_AFTER_MAX_S = 5.0
+# The hint when the queue is full before any batch has been timed: about one batch on a CPU.
+UNMEASURED_RETRY_AFTER_S = 0.1
+# The seconds-per-row estimate is total compute time over total rows of this many recent
+# successful batches: long enough to smooth one slow batch, short enough to follow a change of load.
+ROW_TIME_WINDOW = 16
+# How long stop() waits for an exited device thread to finish joining (it only has to return).
+JOIN_TIMEOUT_S = 1.0
+
+
+class Priority(enum.IntEnum):
+    """Queue class of a request: queued REALTIME rows are dispatched before any BULK row."""
+
+    REALTIME = 0
+    BULK = 1
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class BatcherConfig:
+    """Limits of one batcher.
+
+    Attributes:
+      max_batch_rows: goal rows per device execution (requests are split to fit).
+      max_delay_s: how long the device thread waits, after the oldest queued request arrived, for
+        more rows of the same key before it dispatches a batch that is not full; 0 dispatches as
+        soon as the device is free.
+      max_queue_rows: bound of the queue in goal rows (not requests); beyond it, Overloaded.
+      default_timeout_s: per-request deadline when the caller gives none, seconds.
+      stall_after_s: the device thread counts as stuck (stats().alive is False) when work is queued
+        or running and it has made no progress for this long; keep it above the slowest batch.
+    """
+
+    max_batch_rows: int = 4096
+    max_delay_s: float = 0.001
+    max_queue_rows: int = 65536
+    default_timeout_s: float = 1.0
+    stall_after_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not _is_int(self.max_batch_rows) or self.max_batch_rows < 1:
+            raise ValueError("max_batch_rows must be an integer >= 1")
+        if not _is_real(self.max_delay_s) or self.max_delay_s < 0:
+            raise ValueError("max_delay_s must be a finite number >= 0")
+        if not _is_int(self.max_queue_rows) or self.max_queue_rows < 1:
+            raise ValueError("max_queue_rows must be an integer >= 1")
+        if not _is_real(self.default_timeout_s) or self.default_timeout_s <= 0:
+            raise ValueError("default_timeout_s must be a finite number > 0")
+        if not _is_real(self.stall_after_s) or self.stall_after_s <= 0:
+            raise ValueError("stall_after_s must be a finite number > 0")
+
+
+class BatchOutput(NamedTuple):
+    """What a RunBatch returns for one batch.
+
+    Attributes:
+      arrays: name -> array whose leading dimension is the rows of the batch.
+      padded_rows: rows actually executed (>= rows; the planner pads to a bucket).
+    """
+
+    arrays: dict[str, np.ndarray]
+    padded_rows: int
+
+
+# (goals `(rows, 5)` float32, variant key) -> BatchOutput; called only on the device thread.
+RunBatch = Callable[[np.ndarray, Hashable], BatchOutput]
+
+
+class Result(NamedTuple):
+    """The answer to one submit.
+
+    Attributes:
+      arrays: name -> array with leading dimension n = the request's rows, in the request's order.
+      queue_s: seconds from submit to the start of the first batch that ran it.
+      compute_s: device seconds of the batches that ran it (summed when it was split).
+      batch_rows: rows of the largest batch it ran in.
+    """
+
+    arrays: dict[str, np.ndarray]
+    queue_s: float
+    compute_s: float
+    batch_rows: int
+
+
+class BatcherStats(NamedTuple):
+    """A snapshot of the batcher for metrics and health.
+
+    Attributes:
+      queued_rows: goal rows waiting in the queue (not counting the running batch).
+      queued_requests: requests with at least one row waiting.
+      batches: successful run_batch calls.
+      rows: goal rows of the successful batches.
+      padded_rows: rows the successful batches executed, padding included.
+      rejected: submits refused with Overloaded (queue full or deadline out of reach).
+      expired: requests that got DeadlineExceeded.
+      cancelled: requests whose caller was cancelled.
+      failed_batches: run_batch calls that raised or returned a malformed output.
+      alive: the device thread runs and made progress within stall_after_s while work was waiting.
+      estimated_row_time_s: measured device seconds per goal row; None before the first batch.
+    """
+
+    queued_rows: int
+    queued_requests: int
+    batches: int
+    rows: int
+    padded_rows: int
+    rejected: int
+    expired: int
+    cancelled: int
+    failed_batches: int
+    alive: bool
+    estimated_row_time_s: float | None
+
+
+class _State(enum.Enum):
+    NEW = "new"
+    RUNNING = "running"
+    DRAINING = "draining"
+    STOPPED = "stopped"
+
+
+class _Outcome(enum.Enum):
+    """How a request left the batcher; set exactly once, under the lock."""
+
+    DONE = "done"
+    FAILED = "failed"
+    EXPIRED = "expired"
+    CANCELLED = "cancelled"
+    STOPPED = "stopped"
+
+
+@dataclasses.dataclass(eq=False)
+class _Request:
+    """One submit. Fields after `future` change under the batcher's lock only."""
+
+    goals: np.ndarray  # (n, 5) float32, the batcher's own copy
+    key: Hashable
+    priority: Priority
+    seq: int  # submit order, for age
+    submitted_at: float  # time.monotonic()
+    timeout_s: float
+    deadline: float  # time.monotonic()
+    future: asyncio.Future[Result]
+    next_row: int = 0  # rows handed to batches so far
+    outcome: _Outcome | None = None
+    pieces: list[dict[str, np.ndarray]] = dataclasses.field(default_factory=list)
+    rows_done: int = 0
+    queue_s: float | None = None
+    compute_s: float = 0.0
+    batch_rows: int = 0
+
+    @property
+    def rows(self) -> int:
+        return self.goals.shape[0]
+
+
+class _Segment(NamedTuple):
+    """Rows `start:stop` of `request`, placed at `offset` in a batch."""
+
+    request: _Request
+    start: int
+    stop: int
+    offset: int
+
+
+class _Batch(NamedTuple):
+    key: Hashable
+    segments: list[_Segment]
+    rows: int
+
+
+# (future, result, exception) to settle on the event loop.
+_Settlement = tuple["asyncio.Future[Result]", "Result | None", "BaseException | None"]
+
+
+def _settle_all(settlements: list[_Settlement]) -> None:
+    """Runs on the event loop: resolve each future that nobody has given up on."""
+    for future, result, error in settlements:
+        if future.done():
+            continue
+        if error is not None:
+            future.set_exception(error)
+        else:
+            future.set_result(result)
+
+
+def _clamp_retry_after(seconds: float) -> float:
+    return min(max(seconds, RETRY_AFTER_MIN_S), RETRY_AFTER_MAX_S)
+
+
+def _check_goals(goals: Any) -> np.ndarray:
+    """Validate and copy the goals of a submit.
+
+    Args:
+      goals: `(n, 5)` float array, n >= 1.
+    Returns:
+      `(n, 5)` float32, a fresh C-contiguous copy (the caller may reuse its buffer).
+    """
+    try:
+        array = np.asarray(goals)
+    except (TypeError, ValueError) as exc:  # ragged nested lists, objects numpy cannot read
+        message = f"goals must be an (n, {GOAL_WIDTH}) float array: {exc}"
+        raise InvalidRequest(message, field="goals") from exc
+    if array.dtype.kind != "f":
+        raise InvalidRequest(f"goals must be a float array, got dtype {array.dtype}", field="goals")
+    if array.ndim != 2 or array.shape[1] != GOAL_WIDTH:
+        raise InvalidRequest(
+            f"goals must have shape (n, {GOAL_WIDTH}), got {array.shape}", field="goals"
+        )
+    if array.shape[0] < 1:
+        raise InvalidRequest("goals must have at least 1 row", field="goals")
+    return np.array(array, dtype=np.float32, order="C", copy=True)
+
+
+def _check_timeout(timeout_s: Any) -> float:
+    if not _is_real(timeout_s) or timeout_s <= 0:
+        raise InvalidRequest(
+            f"timeout_s must be a finite number > 0, got {timeout_s!r}", field="timeout_s"
+        )
+    return float(timeout_s)
+
+
+def _check_priority(priority: Any) -> Priority:
+    try:
+        return Priority(priority)
+    except ValueError:
+        raise InvalidRequest(f"unknown priority {priority!r}", field="priority") from None
+
+
+def _check_output(output: Any, rows: int) -> tuple[dict[str, np.ndarray], int]:
+    """Validate what run_batch returned for a batch of `rows` rows.
+
+    Returns:
+      arrays as numpy (each `(rows, ...)`) and padded_rows.
+    Raises:
+      RuntimeError naming what is wrong.
+    """
+    if not isinstance(output, tuple) or len(output) != 2:
+        raise RuntimeError(f"run_batch must return a BatchOutput, got {type(output).__name__}")
+    arrays, padded_rows = output
+    if not isinstance(arrays, Mapping):
+        raise RuntimeError(f"run_batch must return a dict of arrays, got {type(arrays).__name__}")
+    if not _is_int(padded_rows) or padded_rows < rows:
+        raise RuntimeError(f"run_batch reported padded_rows={padded_rows!r} for a batch of {rows}")
+    checked: dict[str, np.ndarray] = {}
+    for name, value in arrays.items():
+        try:
+            # For jax outputs this is the device-to-host copy, so it is timed as device work.
+            array = np.asarray(value)
+        except Exception as exc:
+            raise RuntimeError(f"run_batch returned array {name!r} that is not an array") from exc
+        if array.ndim == 0:
+            raise RuntimeError(f"run_batch returned a scalar {name!r} for a batch of {rows}")
+        if array.shape[0] != rows:
+            raise RuntimeError(
+                f"run_batch returned {array.shape[0]} rows for a batch of {rows} (array {name!r})"
+            )
+        checked[name] = array
+    return checked, int(padded_rows)
+
+
+def _batch_error(error: Exception, rows: int) -> Exception:
+    """The exception for the requests of a failed batch: TrajgenError as is, others wrapped."""
+    if isinstance(error, TrajgenError):
+        return error
+    wrapped = RuntimeError(f"run_batch failed on a batch of {rows} rows: {error!r}")
+    wrapped.__cause__ = error
+    return wrapped
+
+
+def _assemble(request: _Request) -> Result:
+    """Concatenate the pieces of a finished request, in row order."""
+    if len(request.pieces) == 1:
+        arrays = request.pieces[0]
+    else:
+        names = request.pieces[0].keys()
+        arrays = {name: np.concatenate([p[name] for p in request.pieces]) for name in names}
+    return Result(
+        arrays=arrays,
+        queue_s=request.queue_s if request.queue_s is not None else 0.0,
+        compute_s=request.compute_s,
+        batch_rows=request.batch_rows,
+    )
+
+
+class Batcher:
+    """Coalesces goal rows of concurrent requests into batches run by one device thread.
+
+    The asyncio side (submit, stop) only takes the queue lock for bookkeeping; the device thread
+    never holds it while running a batch, and hands results back with loop.call_soon_threadsafe.
+    Queued work leaves the queue as soon as its caller gives up (deadline or cancellation), so a
+    storm of abandoned requests cannot clog it.
+
+    Args:
+      run_batch: the compiled computation; called only on the device thread.
+      config: limits; see BatcherConfig.
+    """
+
+    def __init__(self, run_batch: RunBatch, config: BatcherConfig = BatcherConfig()) -> None:
+        if not callable(run_batch):
+            raise TypeError("run_batch must be callable")
+        self._run_batch = run_batch
+        self._config = config
+        self._cond = threading.Condition()
+        self._state = _State.NEW
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._exited: asyncio.Event | None = None
+        self._drain_deadline = math.inf
+        # priority -> key -> requests in submit order; entries retired meanwhile are skipped lazily.
+        self._queues: dict[Priority, dict[Hashable, collections.deque[_Request]]] = {
+            p: {} for p in Priority
+        }
+        self._seq = 0
+        self._queued_rows = 0
+        self._queued_requests = 0
+        self._priority_rows = [0 for _ in Priority]
+        self._key_rows: dict[Hashable, int] = {}
+        self._running: list[_Request] = []
+        self._running_rows = 0
+        self._running_since = 0.0
+        self._progress_at = time.monotonic()
+        self._timings: collections.deque[tuple[float, int]] = collections.deque()
+        self._timed_s = 0.0
+        self._timed_rows = 0
+        self._batches = 0
+        self._rows = 0
+        self._padded_rows = 0
+        self._rejected = 0
+        self._expired = 0
+        self._cancelled = 0
+        self._failed_batches = 0
+
+    # ---------------------------------------------------------------- lifecycle
+
+    async def start(self) -> None:
+        """Start the device thread on the running event loop; a second call does nothing."""
+        loop = asyncio.get_running_loop()
+        with self._cond:
+            if self._state is _State.RUNNING:
+                if loop is not self._loop:
+                    raise RuntimeError("Batcher was started on another event loop")
+                return
+            if self._state is not _State.NEW:
+                raise RuntimeError("a stopped Batcher cannot be started again")
+            self._loop = loop
+            self._exited = asyncio.Event()
+            self._thread = threading.Thread(
+                target=self._device_loop, name="trajgen-device", daemon=True
+            )
+            self._state = _State.RUNNING
+            self._progress_at = time.monotonic()
+        self._thread.start()
+
+    async def stop(self, *, grace_s: float = 5.0) -> None:
+        """Stop accepting, finish queued work within grace_s, then fail what is left with NotReady.
+
+        Args:
+          grace_s: seconds to let the device thread drain the queue (>= 0).
+        """
+        if not _is_real(grace_s) or grace_s < 0:
+            raise ValueError("grace_s must be a finite number >= 0")
+        with self._cond:
+            if self._state is _State.NEW:
+                self._state = _State.STOPPED
+                return
+            if self._state is not _State.RUNNING:
+                return
+            self._state = _State.DRAINING
+            self._drain_deadline = time.monotonic() + grace_s
+            self._cond.notify_all()
+        assert self._exited is not None and self._thread is not None
+        try:
+            await asyncio.wait_for(self._exited.wait(), timeout=grace_s)
+        except TimeoutError:
+            pass
+        with self._cond:
+            self._state = _State.STOPPED
+            leftovers = [r for by_key in self._queues.values() for q in by_key.values() for r in q]
+            leftovers += self._running
+            error = NotReady("the batcher stopped before the request finished")
+            settlements: list[_Settlement] = [
+                (r.future, None, error) for r in leftovers if self._retire(r, _Outcome.STOPPED)
+            ]
+            for by_key in self._queues.values():
+                by_key.clear()
+            self._cond.notify_all()
+        _settle_all(settlements)
+        if self._exited.is_set():
+            self._thread.join(timeout=JOIN_TIMEOUT_S)
+        # Otherwise the thread is still inside run_batch; a daemon, it exits when that returns.
+
+    # ---------------------------------------------------------------- submit
+
+    async def submit(
+        self,
+        goals: np.ndarray,
+        key: Hashable,
+        *,
+        timeout_s: float | None = None,
+        priority: Priority = Priority.REALTIME,
+    ) -> Result:
+        """Queue goal rows and wait for their results.
+
+        Args:
+          goals: `(n, 5)` float rows (x, y, theta, kappa0, kappa_f), n >= 1.
+          key: the compiled variant; rows of different keys never share a batch.
+          timeout_s: deadline from now, seconds; default config.default_timeout_s.
+          priority: REALTIME rows are dispatched before BULK rows.
+        Returns:
+          Result whose arrays have leading dimension n, in the order of `goals`.
+        Raises:
+          InvalidRequest: bad goals, timeout_s or priority.
+          NotReady: not started, or stopping.
+          Overloaded: the queue is full, or the measured backlog cannot finish before the deadline.
+          DeadlineExceeded: the deadline passed before the result was ready.
+        """
+        rows_array = _check_goals(goals)
+        rows = rows_array.shape[0]
+        if rows > self._config.max_queue_rows:
+            raise InvalidRequest(
+                f"goals has {rows} rows; this batcher queues at most "
+                f"{self._config.max_queue_rows}",
+                field="goals",
+            )
+        timeout = self._config.default_timeout_s if timeout_s is None else _check_timeout(timeout_s)
+        level = _check_priority(priority)
+        hash(key)  # a TypeError here, before anything is queued
+        loop = asyncio.get_running_loop()
+        with self._cond:
+            if self._state is not _State.RUNNING:
+                raise NotReady(
+                    "the batcher is not started" if self._state is _State.NEW
+                    else "the batcher is stopping"
+                )
+            if loop is not self._loop:
+                raise RuntimeError("submit must run on the event loop that started the Batcher")
+            now = time.monotonic()
+            self._admit(rows, level, timeout, now)
+            request = _Request(
+                goals=rows_array, key=key, priority=level, seq=self._seq, submitted_at=now,
+                timeout_s=timeout, deadline=now + timeout, future=loop.create_future(),
+            )
+            self._seq += 1
+            self._enqueue(request, now)
+            self._cond.notify()
+        return await self._wait(request)
+
+    def _admit(self, rows: int, priority: Priority, timeout_s: float, now: float) -> None:
+        """Raise Overloaded if the request does not fit or cannot finish in time. Under the lock."""
+        limit = self._config.max_queue_rows
+        row_time = self._row_time()
+        if self._queued_rows + rows > limit:
+            self._rejected += 1
+            excess = self._queued_rows + rows - limit
+            hint = UNMEASURED_RETRY_AFTER_S if row_time is None else excess * row_time
+            raise Overloaded(
+                f"queue full: {self._queued_rows} goal rows queued, {rows} more would exceed "
+                f"the bound of {limit}",
+                retry_after_s=_clamp_retry_after(hint),
+            )
+        if row_time is None:
+            return  # nothing measured yet: no estimate, admit
+        # Rows dispatched before this one: queued rows of its priority or higher, then its own,
+        # after what is left of the running batch. With its own rows it is the time to finish.
+        ahead = sum(self._priority_rows[: priority + 1])
+        running_left = 0.0
+        if self._running_rows:
+            running_left = max(0.0, self._running_rows * row_time - (now - self._running_since))
+        wait_s = (ahead + rows) * row_time + running_left
+        if wait_s > timeout_s:
+            self._rejected += 1
+            raise Overloaded(
+                f"estimated wait {wait_s:.3f} s exceeds the deadline of {timeout_s:.3f} s",
+                retry_after_s=_clamp_retry_after(wait_s - timeout_s),
+            )
+
+    def _enqueue(self, request: _Request, now: float) -> None:
+        """Append to its queue and count its rows. Under the lock."""
+        if self._queued_rows == 0 and not self._running:
+            self._progress_at = now  # the stall clock starts when idle work arrives
+        by_key = self._queues[request.priority]
+        by_key.setdefault(request.key, collections.deque()).append(request)
+        self._count_queued(request, request.rows)
+        self._queued_requests += 1
+
+    async def _wait(self, request: _Request) -> Result:
+        """Await the request's future until its deadline; withdraw it when the caller gives up."""
+        future = request.future
+        try:
+            done, _ = await asyncio.wait((future,), timeout=request.deadline - time.monotonic())
+        except asyncio.CancelledError:
+            with self._cond:
+                if self._retire(request, _Outcome.CANCELLED):
+                    self._cancelled += 1
+            if future.done() and not future.cancelled():
+                future.exception()  # settled just now; mark it retrieved so nothing warns
+            future.cancel()
+            raise
+        if done:
+            return future.result()
+        with self._cond:
+            expired_now = self._retire(request, _Outcome.EXPIRED)
+            if expired_now:
+                self._expired += 1
+            outcome = request.outcome
+        if expired_now or outcome is _Outcome.EXPIRED:
+            future.cancel()
+            raise DeadlineExceeded(
+                f"the request did not finish within its deadline of {request.timeout_s:.3g} s"
+            )
+        # It finished just as the deadline passed; its settlement is already on the way.
+        return await future
+
+    # ---------------------------------------------------------------- bookkeeping (under the lock)
+
+    def _count_queued(self, request: _Request, rows: int) -> None:
+        """Add `rows` (negative to remove) to the queued-row counters."""
+        self._queued_rows += rows
+        self._priority_rows[request.priority] += rows
+        left = self._key_rows.get(request.key, 0) + rows
+        if left:
+            self._key_rows[request.key] = left
+        else:
+            self._key_rows.pop(request.key, None)
+
+    def _retire(self, request: _Request, outcome: _Outcome) -> bool:
+        """Mark the request finished and drop its queued rows; False when it already was."""
+        if request.outcome is not None:
+            return False
+        request.outcome = outcome
+        remaining = request.rows - request.next_row
+        if remaining:
+            self._count_queued(request, -remaining)
+            self._queued_requests -= 1
+        return True
+
+    def _row_time(self) -> float | None:
+        return self._timed_s / self._timed_rows if self._timed_rows else None
+
+    def _record_timing(self, seconds: float, rows: int) -> None:
+        self._timings.append((seconds, rows))
+        self._timed_s += seconds
+        self._timed_rows += rows
+        if len(self._timings) > ROW_TIME_WINDOW:
+            old_s, old_rows = self._timings.popleft()
+            self._timed_s -= old_s
+            self._timed_rows -= old_rows
+
+    def _head(self) -> _Request | None:
+        """The next request to serve: highest priority, then oldest. Drops retired heads."""
+        for level in Priority:
+            by_key = self._queues[level]
+            best: _Request | None = None
+            for key in list(by_key):
+                queue = by_key[key]
+                while queue and queue[0].outcome is not None:
+                    queue.popleft()
+                if not queue:
+                    del by_key[key]
+                elif best is None or queue[0].seq < best.seq:
+                    best = queue[0]
+            if best is not None:
+                return best
+        return None
+
+    def _take(self, key: Hashable, now: float) -> tuple[list[_Segment], list[_Settlement]]:
+        """Move up to max_batch_rows queued rows of `key` into a batch, by priority then age.
+
+        Returns:
+          the segments of the batch, and DeadlineExceeded settlements for expired requests skipped.
+        """
+        budget = self._config.max_batch_rows
+        segments: list[_Segment] = []
+        expired: list[_Settlement] = []
+        offset = 0
+        for level in Priority:
+            queue = self._queues[level].get(key)
+            while queue and budget:
+                request = queue[0]
+                if request.outcome is not None:
+                    queue.popleft()
+                    continue
+                if now >= request.deadline:
+                    self._retire(request, _Outcome.EXPIRED)
+                    self._expired += 1
+                    error = DeadlineExceeded(
+                        f"the deadline of {request.timeout_s:.3g} s passed while the request "
+                        "was queued"
+                    )
+                    expired.append((request.future, None, error))
+                    queue.popleft()
+                    continue
+                take = min(budget, request.rows - request.next_row)
+                start = request.next_row
+                request.next_row += take
+                self._count_queued(request, -take)
+                segments.append(_Segment(request, start, start + take, offset))
+                offset += take
+                budget -= take
+                if request.next_row == request.rows:
+                    self._queued_requests -= 1
+                    queue.popleft()
+            if queue is not None and not queue:
+                del self._queues[level][key]
+        return segments, expired
+
+    # ---------------------------------------------------------------- device thread
+
+    def _post(self, callback: Callable[..., None], *args: Any) -> None:
+        """Schedule callback(*args) on the event loop from the device thread."""
+        assert self._loop is not None
+        try:
+            self._loop.call_soon_threadsafe(callback, *args)
+        except RuntimeError:
+            pass  # the loop is closed: nobody is waiting any more
+
+    def _should_exit(self, now: float) -> bool:
+        if self._state is _State.STOPPED:
+            return True
+        if self._state is _State.DRAINING:
+            return self._queued_rows == 0 or now >= self._drain_deadline
+        return False
+
+    def _next_batch(self) -> _Batch | None:
+        """Block until a batch is due and take it; None when the thread should exit."""
+        with self._cond:
+            while True:
+                now = time.monotonic()
+                if self._should_exit(now):
+                    return None
+                head = self._head()
+                if head is None:
+                    for by_key in self._queues.values():
+                        by_key.clear()  # nothing is queued, so only retired entries remain
+                    self._progress_at = now
+                    self._cond.wait()
+                    continue
+                due = head.submitted_at + self._config.max_delay_s
+                full = self._key_rows.get(head.key, 0) >= self._config.max_batch_rows
+                if now < due and not full and self._state is _State.RUNNING:
+                    self._cond.wait(timeout=due - now)
+                    continue
+                segments, expired = self._take(head.key, now)
+                if expired:
+                    self._post(_settle_all, expired)
+                if not segments:
+                    continue
+                self._running = [segment.request for segment in segments]
+                rows = segments[-1].offset + segments[-1].stop - segments[-1].start
+                self._running_rows = rows
+                self._running_since = now
+                self._progress_at = now
+                return _Batch(head.key, segments, rows)
+
+    def _execute(self, batch: _Batch) -> None:
+        """Run one batch and settle the requests it finished or failed."""
+        goals = np.concatenate([s.request.goals[s.start : s.stop] for s in batch.segments])
+        started = time.monotonic()
+        error: Exception | None = None
+        arrays: dict[str, np.ndarray] = {}
+        padded_rows = batch.rows
+        try:
+            output = self._run_batch(goals, batch.key)
+        except Exception as exc:  # a failing batch fails only its own requests
+            error = _batch_error(exc, batch.rows)
+        else:
+            try:
+                arrays, padded_rows = _check_output(output, batch.rows)
+            except RuntimeError as exc:
+                error = exc
+        finished_at = time.monotonic()
+        compute_s = finished_at - started
+        # Copy each request's rows out now: run_batch may reuse its output buffers next batch.
+        pieces = [
+            {name: a[s.offset : s.offset + s.stop - s.start].copy() for name, a in arrays.items()}
+            for s in batch.segments
+        ]
+        settlements: list[_Settlement] = []
+        finished: list[_Request] = []
+        with self._cond:
+            self._running = []
+            self._running_rows = 0
+            self._progress_at = finished_at
+            if error is not None:
+                self._failed_batches += 1
+                for segment in batch.segments:
+                    if self._retire(segment.request, _Outcome.FAILED):
+                        settlements.append((segment.request.future, None, error))
+            else:
+                self._batches += 1
+                self._rows += batch.rows
+                self._padded_rows += padded_rows
+                self._record_timing(compute_s, batch.rows)
+                for segment, piece in zip(batch.segments, pieces):
+                    request = segment.request
+                    if request.outcome is not None:
+                        continue  # cancelled, expired or stopped meanwhile: discard
+                    request.pieces.append(piece)
+                    request.rows_done += segment.stop - segment.start
+                    if request.queue_s is None:
+                        request.queue_s = started - request.submitted_at
+                    request.compute_s += compute_s
+                    request.batch_rows = max(request.batch_rows, batch.rows)
+                    if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
+                        finished.append(request)
+        for request in finished:
+            try:
+                settlements.append((request.future, _assemble(request), None))
+            except Exception as exc:  # pieces that do not concatenate: fail this request only
+                failure = RuntimeError(f"could not reassemble a split request: {exc!r}")
+                failure.__cause__ = exc
+                settlements.append((request.future, None, failure))
+            request.pieces = []
+        if settlements:
+            self._post(_settle_all, settlements)
+
+    def _device_loop(self) -> None:
+        """Body of the device thread: take a batch, run it, repeat until stopped."""
+        try:
+            while True:
+                batch = self._next_batch()
+                if batch is None:
+                    return
+                self._execute(batch)
+        finally:
+            if self._exited is not None:
+                self._post(self._exited.set)
+
+    # ---------------------------------------------------------------- stats
+
+    def stats(self) -> BatcherStats:
+        """A consistent snapshot of queue depth, counters and health."""
+        with self._cond:
+            now = time.monotonic()
+            idle = self._queued_rows == 0 and not self._running
+            thread_ok = self._thread is not None and self._thread.is_alive()
+            progressing = idle or now - self._progress_at <= self._config.stall_after_s
+            return BatcherStats(
+                queued_rows=self._queued_rows,
+                queued_requests=self._queued_requests,
+                batches=self._batches,
+                rows=self._rows,
+                padded_rows=self._padded_rows,
+                rejected=self._rejected,
+                expired=self._expired,
+                cancelled=self._cancelled,
+                failed_batches=self._failed_batches,
+                alive=thread_ok and self._state is not _State.STOPPED and progressing,
+                estimated_row_time_s=self._row_time(),
+            )

@@ -31,7 +31,7 @@ lut: $(STAMP)
 
 # The bundled model: train on the LUT with the default recipe, then evaluate it (docs/accuracy.md).
 model: $(STAMP) data/lut-paper.npz
-	$(VENV)/bin/trajgen train --lut data/lut-paper.npz -o service/trajgen/models/default
+	$(VENV)/bin/trajgen train --lut data/lut-paper.npz -o service/trajgen/models/default --workdir artifacts/train
 	$(VENV)/bin/trajgen evaluate --lut data/lut-paper.npz -o artifacts/evaluation
 
 data/lut-paper.npz: | $(STAMP)

@@ -59,7 +59,7 @@ ENDPOINT_PANELS = 6
 MAX_TURN_PER_PANEL = 4.0
 # Sampled states integrate each gap between consecutive samples with at least this many nodes, and
 # with at least ENDPOINT_PANELS * GAUSS_ORDER nodes in total, so few samples stay as accurate as many.
-MIN_NODES_PER_GAP = 4
+MIN_NODES_PER_GAP = 3
 
 
 def _gauss_legendre_unit(order: int) -> tuple[np.ndarray, np.ndarray]:

@@ -36,9 +36,7 @@ from trajgen.errors import InvalidRequest
 from trajgen.fileio import atomic_write_bytes, atomic_writer
 from trajgen.limits import GOAL_COLUMNS, PARAM_COLUMNS
 from trajgen.model import irbfn
-from trajgen.core import spiral
 from trajgen.model.artifact import save_model
-from trajgen.model.predict import predict_params
 from trajgen.offline.lut import load_lut
 
 # Training points are grouped per region for the least-squares stage; blocks of this many regions
@@ -65,14 +63,11 @@ class TrainConfig:
       validation_fraction: share of rows held out.
       seed: for the split, centre sampling and batch order.
       ridge: Tikhonov term of the normal equations, relative to their mean diagonal.
-      length_weight_power: rows are weighted by (arc_length / mean arc_length) ** this in the
-        least-squares stage: a curvature error moves the endpoint about sf^2 times as far, so long
-        trajectories need more accurate outputs for the same endpoint accuracy (0 = plain MSE).
+      max_length_ratio: drop rows whose spiral is longer than this many times the straight
+        distance (loops; where the solution map jumps between branches), None = keep all.
       epochs: Adam epochs after the least-squares stage (0 = least squares only).
       learning_rate, batch_size: Adam's (the paper's 1e-3 and 2000).
       micro_batch: rows per gradient micro-batch inside a step (cache-friendly on CPU).
-      loss: Adam's objective, "mse" (normalised outputs) or "endpoint" (endpoint error of the
-        integrated spiral).
     """
 
     model: irbfn.IRBFNConfig = irbfn.IRBFNConfig()
@@ -80,8 +75,7 @@ class TrainConfig:
     validation_fraction: float = 0.02
     seed: int = 0
     ridge: float = 1e-7
-    length_weight_power: float = 0.0
-    loss: str = "mse"
+    max_length_ratio: float | None = None
     epochs: int = 0
     learning_rate: float = 1e-3
     batch_size: int = 2000
@@ -100,8 +94,6 @@ class TrainConfig:
         if self.batch_size < 1 or self.micro_batch < 1 or self.batch_size % self.micro_batch:
             raise InvalidRequest("batch_size must be a positive multiple of micro_batch",
                                  field="batch_size")
-        if self.loss not in ("mse", "endpoint"):
-            raise InvalidRequest("loss must be 'mse' or 'endpoint'", field="loss")
         if not (self.learning_rate > 0 and self.ridge >= 0):
             raise InvalidRequest("learning_rate must be > 0 and ridge >= 0", field="learning_rate")
 
@@ -145,6 +137,9 @@ def load_dataset(lut_path: Path, config: TrainConfig) -> Dataset:
     for col, name in enumerate(GOAL_COLUMNS):
         if col not in in_cols and name != "kappa0":
             keep &= table.goals[:, col] == 0.0
+    if config.max_length_ratio is not None:
+        distance = np.hypot(table.goals[:, 0], table.goals[:, 1])
+        keep &= table.params[:, 4] <= config.max_length_ratio * distance
     x = table.goals[keep][:, in_cols]
     y = table.params[keep][:, out_cols]
     inside = np.asarray(irbfn.in_domain(model, x))
@@ -212,13 +207,12 @@ def _normal_equations(params: irbfn.Params, model: irbfn.IRBFNConfig, regions: j
 
 
 def fit_heads(params: irbfn.Params, model: irbfn.IRBFNConfig, x: np.ndarray, y: np.ndarray, *,
-              ridge: float, row_weight: np.ndarray | None = None,
-              progress: bool = True) -> irbfn.Params:
+              ridge: float, progress: bool = True) -> irbfn.Params:
     """Solve every region's head by weighted least squares (centres and widths stay fixed).
 
     Args:
       params: with centres and widths set; model: per_region head.
-      x: `(n, D)` raw inputs; y: `(n, O)` raw targets; row_weight: optional `(n,)` weights.
+      x: `(n, D)` raw inputs; y: `(n, O)` raw targets.
     Returns:
       params with new "weights" `(R, K, O)` and "bias" `(R, O)`.
     """
@@ -227,8 +221,6 @@ def fit_heads(params: irbfn.Params, model: irbfn.IRBFNConfig, x: np.ndarray, y: 
     if model.head != "per_region":
         raise InvalidRequest("the least-squares stage needs head = 'per_region'", field="head")
     point, gamma, starts = region_point_lists(model, x)
-    if row_weight is not None:
-        gamma = gamma * row_weight[point]
     xn = (x - np.asarray(model.input_mean)) / np.asarray(model.input_scale)
     yn = (y - np.asarray(model.output_mean)) / np.asarray(model.output_scale)
     params64 = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
@@ -259,14 +251,6 @@ def fit_heads(params: irbfn.Params, model: irbfn.IRBFNConfig, x: np.ndarray, y: 
     return {**params, "weights": jnp.asarray(weights), "bias": jnp.asarray(bias)}
 
 
-def length_weights(model: irbfn.IRBFNConfig, y: np.ndarray, power: float) -> np.ndarray | None:
-    """`(n,)` row weights (sf / mean sf) ** power, or None for power 0. y: `(n, O)` raw targets."""
-    if power == 0 or "arc_length" not in model.output_names:
-        return None
-    sf = y[:, model.output_names.index("arc_length")]
-    return (sf / sf.mean()) ** power
-
-
 # --------------------------------------------------------------------------------------------
 # Loss and Adam
 
@@ -295,29 +279,15 @@ def mse(params: irbfn.Params, model: irbfn.IRBFNConfig, x: np.ndarray, y: np.nda
     return total / (len(x) * model.num_outputs)
 
 
-def _endpoint_loss(params: irbfn.Params, model: irbfn.IRBFNConfig, x: jax.Array) -> jax.Array:
-    """Mean squared endpoint error (m^2, rad^2) of the predicted spirals: the task's own measure."""
-    goals = jnp.zeros((x.shape[0], len(GOAL_COLUMNS)), x.dtype)
-    for i, name in enumerate(model.input_names):
-        goals = goals.at[:, GOAL_COLUMNS.index(name)].set(x[:, i])
-    predicted = predict_params(model, params, goals)
-    poses = jax.vmap(spiral.endpoint)(predicted)
-    return jnp.mean(jnp.sum((poses - goals[:, :3]) ** 2, axis=-1))
-
-
 def make_train_step(model: irbfn.IRBFNConfig, optimizer: optax.GradientTransformation,
-                    micro_batch: int, loss: str = "mse"):
+                    micro_batch: int):
     """A jitted `(params, opt_state, x (B, D), y (B, O)) -> (params, opt_state, loss)`.
 
     The batch is split into micro-batches of `micro_batch` rows whose gradients are averaged
-    (same result as one big batch, but the working set stays in cache on a CPU). `loss` is "mse"
-    (normalised outputs, the paper's) or "endpoint" (integrate the predicted spiral and penalise
-    its endpoint error: differentiable trajectory generation used for training itself).
+    (same result as one big batch, but the working set stays in cache on a CPU).
     """
 
     def loss_fn(params, x, y):
-        if loss == "endpoint":
-            return _endpoint_loss(params, model, x)
         err = _predict_normalised(params, model, x) - irbfn.normalise_outputs(model, y)
         return jnp.mean(err**2)
 
@@ -443,7 +413,6 @@ def train(lut_path: Path, output: Path | None, config: TrainConfig = TrainConfig
     if state is None:
         params = irbfn.init_params(model, key, inputs=data.x_train)
         params = fit_heads(params, model, data.x_train, data.y_train, ridge=config.ridge,
-                           row_weight=length_weights(model, data.y_train, config.length_weight_power),
                            progress=progress)
         log = [{"stage": "lstsq", "epoch": 0,
                 "train_mse": mse(params, model, data.x_train, data.y_train),
@@ -465,7 +434,7 @@ def train(lut_path: Path, output: Path | None, config: TrainConfig = TrainConfig
             print(f"train: resuming from {workdir} after epoch {epoch}")
     write_log(workdir, log)
 
-    step = make_train_step(model, optimizer, config.micro_batch, config.loss)
+    step = make_train_step(model, optimizer, config.micro_batch)
     steps_per_epoch = len(data.x_train) // config.batch_size
     x32, y32 = data.x_train.astype(np.float32), data.y_train.astype(np.float32)
     while epoch < config.epochs:

@@ -1,0 +1,118 @@
+"""The engine both transports share: planner behind the batcher, readiness and Prometheus metrics."""
+
+from __future__ import annotations
+
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from trajgen.core.solver import as_goal_array
+from trajgen.engine.batcher import Batcher, BatcherConfig, BatchOutput, Priority
+from trajgen.engine.planner import Plan, Planner, Variant
+from trajgen.errors import NotReady, TrajgenError
+
+# Histogram buckets from 50 microseconds to 5 seconds: planning work is sub-millisecond per row.
+LATENCY_BUCKETS_S = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25,
+                     0.5, 1.0, 2.5, 5.0)
+ROW_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
+
+
+class Timing(NamedTuple):
+    """Where a request's time went: queue_ms, compute_ms, batch_rows (the largest batch it ran in)."""
+
+    queue_ms: float
+    compute_ms: float
+    batch_rows: int
+
+
+class EngineMetrics:
+    """The engine's Prometheus metrics, in their own registry (one engine, one registry)."""
+
+    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+        self.registry = registry or CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("trajgen_requests", "Planning requests by outcome", ["outcome"],
+                                registry=r)
+        self.goals = Counter("trajgen_goals", "Goal rows planned", registry=r)
+        self.queue_seconds = Histogram("trajgen_queue_seconds", "Time from admission to execution",
+                                       buckets=LATENCY_BUCKETS_S, registry=r)
+        self.compute_seconds = Histogram("trajgen_compute_seconds", "Device time of a request",
+                                         buckets=LATENCY_BUCKETS_S, registry=r)
+        self.batch_rows = Histogram("trajgen_batch_rows", "Goal rows per device execution",
+                                    buckets=ROW_BUCKETS, registry=r)
+        self.padding_ratio = Gauge("trajgen_padding_ratio",
+                                   "Padded rows / executed rows over all batches so far", registry=r)
+        self.queue_rows = Gauge("trajgen_queue_rows", "Goal rows waiting in the queue", registry=r)
+        self.compile_seconds = Gauge("trajgen_compile_seconds",
+                                     "Time to compile every bucket at start-up", registry=r)
+        self.ready = Gauge("trajgen_ready", "1 once the model is loaded and warmed up", registry=r)
+
+
+class Engine:
+    """Planner + batcher + metrics; `generate` is the one call a transport makes."""
+
+    def __init__(self, planner: Planner, config: BatcherConfig = BatcherConfig(), *,
+                 warmup_variants: tuple[Variant, ...] = (Variant(),),
+                 metrics: EngineMetrics | None = None) -> None:
+        self.planner = planner
+        self.config = config
+        self.warmup_variants = warmup_variants
+        self.metrics = metrics or EngineMetrics()
+        self.batcher = Batcher(self._run_batch, config)
+        self.ready = False
+        self._rows_done = 0
+        self._rows_padded = 0
+        self._batches_seen = 0
+
+    def _run_batch(self, goals: np.ndarray, variant: Variant) -> BatchOutput:
+        """Runs on the batcher's device thread only."""
+        arrays, padded = self.planner.run_bucket(goals, variant)
+        self.metrics.batch_rows.observe(len(goals))
+        self._rows_done += len(goals)
+        self._rows_padded += padded
+        self.metrics.padding_ratio.set((self._rows_padded - self._rows_done) / self._rows_padded)
+        return BatchOutput(arrays, padded)
+
+    async def start(self) -> None:
+        """Compile every bucket of the warm-up variants, start the batcher, then turn ready on."""
+        t0 = time.perf_counter()
+        self.planner.warmup(list(self.warmup_variants))
+        self.metrics.compile_seconds.set(time.perf_counter() - t0)
+        await self.batcher.start()
+        self.ready = True
+        self.metrics.ready.set(1)
+
+    async def stop(self, *, grace_s: float = 5.0) -> None:
+        """Stop admitting, finish what is queued (up to grace_s), then stop."""
+        self.ready = False
+        self.metrics.ready.set(0)
+        await self.batcher.stop(grace_s=grace_s)
+
+    async def generate(self, goals: object, variant: Variant, *, timeout_s: float | None = None,
+                       priority: Priority = Priority.REALTIME) -> tuple[Plan, Timing]:
+        """Plan goals `(n, 3..5)` through the batcher. Raises the TrajgenError subclasses."""
+        if not self.ready:
+            self.metrics.requests.labels("not_ready").inc()
+            raise NotReady("the engine is not ready (warming up or draining)")
+        try:
+            variant.check()
+            rows = as_goal_array(goals, dtype=np.float32)
+            result = await self.batcher.submit(rows, variant, timeout_s=timeout_s, priority=priority)
+        except TrajgenError as exc:
+            self.metrics.requests.labels(type(exc).__name__).inc()
+            raise
+        finally:
+            self.metrics.queue_rows.set(self.batcher.stats().queued_rows)
+        self.metrics.requests.labels("ok").inc()
+        self.metrics.goals.inc(len(rows))
+        self.metrics.queue_seconds.observe(result.queue_s)
+        self.metrics.compute_seconds.observe(result.compute_s)
+        plan = Plan(**{k: result.arrays.get(k) for k in Plan._fields})
+        return plan, Timing(result.queue_s * 1e3, result.compute_s * 1e3, result.batch_rows)
+
+    def health(self) -> dict[str, Any]:
+        """Liveness: the device thread is alive and not stuck."""
+        stats = self.batcher.stats()
+        return {"alive": bool(stats.alive), "queued_rows": stats.queued_rows}

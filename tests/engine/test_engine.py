@@ -1,0 +1,88 @@
+"""The engine end to end: real planner, real batcher thread, real asyncio, Prometheus metrics."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+from prometheus_client import generate_latest
+
+from trajgen import solve
+from trajgen.engine.batcher import BatcherConfig
+from trajgen.engine.engine import Engine
+from trajgen.engine.planner import Planner, Variant
+from trajgen.errors import NotReady
+
+VARIANT = Variant(num_samples=16)
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return Planner.load()
+
+
+def _goals(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    goals = np.zeros((n, 5))
+    goals[:, 0] = rng.uniform(2, 9, n)
+    goals[:, 1] = rng.uniform(-4, 4, n)
+    goals[:, 2] = rng.uniform(-0.8, 0.8, n)
+    goals[:, 3] = rng.uniform(-0.5, 0.5, n)
+    return goals
+
+
+@pytest.mark.timeout(120)
+def test_concurrent_small_requests_match_one_big_call_and_share_batches(planner):
+    goals = _goals(96, 0)
+
+    async def scenario():
+        engine = Engine(planner, BatcherConfig(max_delay_s=0.005), warmup_variants=(VARIANT,))
+        await engine.start()
+        try:
+            answers = await asyncio.gather(*(engine.generate(goals[i:i + 1], VARIANT)
+                                             for i in range(len(goals))))
+        finally:
+            await engine.stop()
+        return engine, answers
+
+    engine, answers = asyncio.run(scenario())
+    whole = planner.generate(goals, num_samples=16)
+    params = np.concatenate([plan.params for plan, _ in answers])
+    np.testing.assert_allclose(params, whole.params, rtol=1e-5, atol=1e-6)
+    states = np.concatenate([plan.states for plan, _ in answers])
+    np.testing.assert_allclose(states, whole.states, rtol=1e-5, atol=1e-5)
+    stats = engine.batcher.stats()
+    assert stats.batches < len(goals) / 4, stats  # rows were coalesced into few executions
+    assert max(timing.batch_rows for _, timing in answers) > 1
+    text = generate_latest(engine.metrics.registry).decode()
+    assert 'trajgen_requests_total{outcome="ok"} 96.0' in text
+    assert "trajgen_batch_rows_bucket" in text and "trajgen_compile_seconds" in text
+
+
+@pytest.mark.timeout(120)
+def test_refined_answers_match_the_exact_solver(planner):
+    goals = _goals(40, 1)
+    variant = Variant(num_samples=0, refine_steps=4)
+
+    async def scenario():
+        engine = Engine(planner, warmup_variants=(variant,))
+        await engine.start()
+        try:
+            return await engine.generate(goals, variant)
+        finally:
+            await engine.stop()
+
+    plan, _ = asyncio.run(scenario())
+    exact = solve(goals)
+    both = plan.converged & exact.converged
+    assert both.mean() > 0.9
+    # the same spiral: endpoints within 1e-5 m (float32 serving path vs float64 solver)
+    np.testing.assert_allclose(plan.params[both][:, 4], exact.params[both][:, 4], atol=1e-4)
+    assert plan.endpoint_error[both].max() < 1e-5
+
+
+def test_not_ready_before_start(planner):
+    engine = Engine(planner)
+    with pytest.raises(NotReady):
+        asyncio.run(engine.generate(_goals(1, 2), VARIANT))

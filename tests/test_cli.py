@@ -29,7 +29,7 @@ def test_every_subcommand_has_help():
         assert info.value.code == 0
 
 
-@pytest.mark.parametrize("name", ["serve", "generate", "train", "evaluate", "bench"])
+@pytest.mark.parametrize("name", ["serve", "bench"])
 def test_unbuilt_subcommands_say_so_and_fail(name, capsys):
     assert main([name]) == 1
     assert "not implemented yet" in capsys.readouterr().err
@@ -112,3 +112,26 @@ def test_lut_command_end_to_end_with_shards_and_merge(tmp_path, capsys):
     assert main(["lut", "--x", "1:2:0", "-o", str(out)]) == 2
     assert "step must be positive" in capsys.readouterr().err
     assert main(["lut", "--merge", "-o", str(tmp_path / "none.npz")]) == 2
+
+
+def test_generate_writes_trajectories_and_states(tmp_path, capsys):
+    goals = tmp_path / "g.csv"
+    goals.write_text("x,y,theta,kappa0\n5,1,0.2,0\n4,-1,-0.3,0.2\n30,0,0,0\n")
+    out, states = tmp_path / "o.csv", tmp_path / "s.csv"
+    assert main(["generate", str(goals), "-o", str(out), "--states", str(states), "--num-samples",
+                 "11", "--refine-steps", "4"]) == 0
+    assert "generated 3 trajectories" in capsys.readouterr().err
+    rows = list(csv.DictReader(out.open()))
+    assert [r["in_domain"] for r in rows] == ["true", "true", "false"]
+    assert all(r["converged"] == "true" for r in rows)
+    assert max(float(r["error_x"]) for r in rows) < 1e-3
+    state_rows = list(csv.DictReader(states.open()))
+    assert len(state_rows) == 33 and state_rows[0]["goal"] == "0" and float(state_rows[0]["s"]) == 0
+
+
+def test_train_and_evaluate_report_bad_input(tmp_path, capsys):
+    assert main(["train", "--lut", str(tmp_path / "none.npz"), "-o", str(tmp_path / "m")]) == 2
+    assert "no such LUT file" in capsys.readouterr().err
+    assert main(["evaluate", "--model", str(tmp_path / "none"), "-o", str(tmp_path / "r")]) == 1
+    assert "model directory does not exist" in capsys.readouterr().err
+    assert main(["generate", str(tmp_path / "none.csv"), "-o", str(tmp_path / "o.csv")]) == 2

@@ -86,6 +86,30 @@ def _print_lut_counts(meta: dict, output: Path) -> None:
           f"infeasible -> {output}", file=sys.stderr)
 
 
+GENERATE_COLUMNS = ("x", "y", "theta", "kappa0", "kappa1", "kappa2", "kappa3", "arc_length",
+                    "error_x", "error_y", "error_theta", "in_domain", "feasible", "converged")
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from trajgen.engine.planner import Planner
+    from trajgen.tables import read_goals_csv, write_csv_atomic
+
+    goals = read_goals_csv(args.goals)
+    planner = Planner.load(args.model)
+    plan = planner.generate(goals, num_samples=args.num_samples if args.states else 0,
+                            refine_steps=args.refine_steps)
+    rows = ([*goal[:3], *params, *err, bool(a), bool(b), bool(c)] for goal, params, err, a, b, c in
+            zip(goals, plan.params, plan.endpoint_error, plan.in_domain, plan.feasible, plan.converged))
+    write_csv_atomic(args.output, GENERATE_COLUMNS, rows)
+    if args.states:
+        write_csv_atomic(args.states, ("goal", "s", "x", "y", "theta", "kappa"),
+                         ([i, *state] for i, states in enumerate(plan.states) for state in states))
+    print(f"generated {len(goals)} trajectories: {int(plan.converged.sum())} within 1 mm / 1 mrad, "
+          f"{int((~plan.in_domain).sum())} outside the trained domain -> {args.output}",
+          file=sys.stderr)
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from trajgen.offline import train
 
@@ -160,9 +184,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_solver_options(p)
     p.set_defaults(run=_cmd_solve)
 
-    p = sub.add_parser("generate", help="generate trajectories with the trained IRBFN",
-                       description="Generate trajectories for goals in a CSV file with the model.")
-    p.set_defaults(run=_not_yet(4, "the IRBFN planner"))
+    p = sub.add_parser(
+        "generate", help="generate trajectories with the trained IRBFN",
+        description="Generate trajectories for the goals of GOALS.csv (header x,y,theta[,kappa0,"
+                    "kappa_f]) with the model. Output columns: " + ",".join(GENERATE_COLUMNS) +
+                    " (error_* = |endpoint - goal|; converged = within 1 mm / 1 mrad).")
+    p.add_argument("goals", type=Path, help="input CSV with a header row")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output CSV, one row per goal")
+    p.add_argument("--states", type=Path, help="also write sampled states (goal,s,x,y,theta,kappa)")
+    p.add_argument("--num-samples", type=int, default=100, help="states per trajectory (default 100)")
+    p.add_argument("--refine-steps", type=int, default=0,
+                   help="Newton steps after the network (default 0: raw network)")
+    p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    p.set_defaults(run=_cmd_generate)
 
     p = sub.add_parser(
         "lut", help="build a look-up table of exact solutions over a goal grid",

@@ -94,15 +94,27 @@ class Plan(NamedTuple):
 def _trajectory(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Variant,
                 goal: Array) -> tuple[Array, Array]:
     """One goal `(5,)` -> params `(5,)` and states `(S, 5)` (S = max(num_samples, 2))."""
-    inside = in_model_domain(config, goal[None])[0]
     params = predict_params(config, weights, goal[None])[0]
     if variant.refine_steps:
-        # outside the trained domain the network's output is no start: use the solver's own guess
-        start = jnp.where(inside, params, solver.params_from(goal, solver.initial_guess(goal)))
+        # Beyond the region grid the network's output is no start: use the solver's own guess.
+        # (kappa_f does not matter here: refinement meets any kappa_f from the network's start,
+        # so the start, and the derivatives, do not jump when kappa_f leaves 0.)
+        start = jnp.where(network_covers(config, goal[None])[0], params,
+                          solver.params_from(goal, solver.initial_guess(goal)))
         params = solver.params_from(goal, solver.newton_refine(goal, start[jnp.array([1, 2, 4])],
                                                                variant.refine_steps))
     states = spiral.sample_states(params, max(variant.num_samples, 2))
     return params, states
+
+
+def network_covers(config: irbfn.IRBFNConfig, goals: Array) -> Array:
+    """`(n, 5)` -> `(n,)`: inside the region grid (the domain plus its extra cells) in the split
+    inputs and inside the domain in the others, where the network's output is a sound start."""
+    inputs = model_inputs(config, goals)
+    low, high = np.array(config.domain_low), np.array(config.domain_high)
+    for j, dim in enumerate(config.split_dims):
+        low[dim], high[dim] = config.region_low[j], config.region_high[j]
+    return jnp.all((inputs >= low) & (inputs <= high), axis=-1)
 
 
 def in_model_domain(config: irbfn.IRBFNConfig, goals: Array) -> Array:

@@ -1,0 +1,596 @@
+"""Benchmark: the planner on the paper's set P, dense vs sparse, network vs solver, batching.
+
+This is a benchmark, not a test. Everything runs in one process on the same goals: the paper's
+set P (`trajgen.offline.evaluate.set_p()`, 500 goals, kappa0 = 0) with fresh noise added at each
+evaluation, as the paper does (N(0, 0.05) m on x and y, N(0, 0.01) rad on theta; the noisy copies
+are drawn ahead of time, rounded to float32, and every method gets the same copies, so no RNG
+cost is timed and the float64 solver sees exactly the goals the float32 planner sees).
+
+Measured (each with `time.perf_counter` around a call that returns numpy arrays, so it blocks
+until the result is ready; one untimed warm-up call first, which compiles the shape):
+  1. `Planner.run_bucket` (the compiled call, 500 goals padded to the 512 bucket) with params and
+     100 states per trajectory, in calls per second ("Hz"); the same through `Planner.generate`
+     (validation and splitting in Python); with num_samples=0 (params only); and, to split the
+     time, the network alone (`predict_params`) and the 100-state sampling alone, jitted here.
+  2. The dense network (every region for every input, the paper's formulation) against the
+     sparse one, both as the same full planner composition written here (network -> params ->
+     100 states, jitted), and as the network alone.
+  3. `trajgen.solve` (float64, cold from its initial guess with its fallbacks) against the raw
+     network (refine_steps=0) and against network + k Newton steps, k the smallest in 1..5 whose
+     endpoint errors are all <= 1e-5 on these goals. Endpoint errors are measured independently
+     of both (`bench_solver.true_endpoint_error`: 256-node Gauss-Legendre in float64).
+  4. jacobians=True (100 states) against the plain call.
+  5. The Engine: 64 concurrent asyncio callers sending 1-goal requests, batched vs
+     max_batch_rows=1.
+  6. Peak RSS and cold start-up time (load + warm-up of every bucket) in a fresh subprocess.
+
+Per-call figures are the median of the timed calls ("Hz" = 1 / median); the best call is shown
+too. Run `python bench/bench_planner.py` (full), `--quick` (fewer repeats, a check run) and
+`--no-doc` (do not touch docs/benchmarks.md). Prints a table with PASS/MISS against each target
+and replaces the section named in SECTION of docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime as _dt
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+# bench/ is on sys.path when this file runs as a script; reuse the solver benchmark's helpers
+# (timing, machine description, source revision, doc writing, independent endpoint error).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_solver  # noqa: E402
+from bench_solver import (  # noqa: E402
+    DOC,
+    ROOT,
+    best_time,
+    command_line,
+    machine,
+    source_revision,
+    true_endpoint_error,
+)
+
+SECTION = "## Planner: the paper's benchmark, dense vs sparse, network vs solver, batching"
+
+SEED = 20240608
+# The paper's evaluation noise (standard deviations): metres on x and y, radians on theta.
+NOISE_XY_M = 0.05
+NOISE_THETA_RAD = 0.01
+NUM_SAMPLES = 100
+# Refinement must bring every endpoint error (max over x, y in m and theta in rad) below this.
+REFINE_TARGET = 1e-5
+MAX_REFINE_TRY = 5
+# Engine benchmark: concurrent callers, 1-goal requests per caller, per-request deadline.
+CALLERS = 64
+ENGINE_TIMEOUT_S = 30.0  # generous: the comparison is throughput, not admission control
+ENGINE_MAX_DELAY_S = 0.001
+ENGINE_MAX_BATCH_ROWS = 512
+
+# Targets from the issue, and the paper's figure.
+TARGET_HZ = 1000.0
+PAPER_HZ = 230.0  # 500 trajectories per call on an RTX 2070 Super
+TARGET_DENSE_RATIO = 50.0
+TARGET_RAW_VS_SOLVE = 20.0
+TARGET_REFINED_VS_SOLVE = 5.0
+TARGET_JACOBIAN_COST = 4.0  # at most
+TARGET_BATCHING = 10.0
+
+# (repeats of fast calls, of slow calls (solve), of dense calls, requests per engine caller)
+FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "requests": 20, "pool": 200}
+QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "requests": 5, "pool": 30}
+
+
+# ---------------------------------------------------------------------------------------------
+# goals and functions under test
+# ---------------------------------------------------------------------------------------------
+
+def noisy_set_p(count: int, seed: int = SEED) -> list[np.ndarray]:
+    """`count` noisy copies of set P, each `(500, 5)` float32 (float32 so all methods agree)."""
+    from trajgen.offline.evaluate import set_p
+
+    rng = np.random.default_rng(seed)
+    base = set_p()
+    sigma = np.array([NOISE_XY_M, NOISE_XY_M, NOISE_THETA_RAD, 0.0, 0.0])
+    return [(base + rng.normal(size=base.shape) * sigma).astype(np.float32) for _ in range(count)]
+
+
+def dense_predict_params(config, weights, goals):
+    """`predict_params` with the dense network: the same composition, every region evaluated."""
+    import jax.numpy as jnp
+
+    from trajgen.limits import PARAM_COLUMNS
+    from trajgen.model.irbfn import apply_dense
+    from trajgen.model.predict import model_inputs
+
+    outputs = apply_dense(weights, config, model_inputs(config, goals)).astype(goals.dtype)
+    columns = {"kappa0": goals[:, 3], "kappa3": goals[:, 4]}
+    for i, name in enumerate(config.output_names):
+        columns[name] = outputs[:, i]
+    return jnp.stack([columns[name] for name in PARAM_COLUMNS], axis=-1)
+
+
+def build_network_plan_fn(config, predict_fn, num_samples: int):
+    """jit of `(weights, goals (n, 5)) -> (params (n, 5), states (n, S, 5) or None)`."""
+    import jax
+
+    from trajgen.core import spiral
+
+    def plan(weights, goals):
+        params = predict_fn(config, weights, goals)
+        if not num_samples:
+            return params, None
+        return params, jax.vmap(lambda p: spiral.sample_states(p, num_samples))(params)
+
+    return jax.jit(plan)
+
+
+def build_states_fn(num_samples: int):
+    """jit of `params (n, 5) -> states (n, S, 5)`: the sampling alone."""
+    import jax
+
+    from trajgen.core import spiral
+
+    return jax.jit(jax.vmap(lambda p: spiral.sample_states(p, num_samples)))
+
+
+def blocking(fn, *args):
+    """Call a jitted function and bring every output back as numpy (which blocks)."""
+    out = fn(*args)
+    outs = out if isinstance(out, tuple) else (out,)
+    return [None if a is None else np.asarray(a) for a in outs]
+
+
+def cycle(pool: list[np.ndarray]):
+    """An endless iterator over the noisy goal sets (a fresh set per call)."""
+    while True:
+        yield from pool
+
+
+def timed(fn, pool: list[np.ndarray], repeats: int) -> dict:
+    """Warm up on pool[0], then time `fn(goals)` on `repeats` fresh goal sets.
+
+    Returns:
+      dict: median_s, best_s, hz (1 / median), best_hz, repeats, out (the last output).
+    """
+    fn(pool[0])
+    sets = cycle(pool)
+    best, times, out = best_time(lambda: fn(next(sets)), repeats)
+    median = float(np.median(times))
+    return {"median_s": median, "best_s": best, "hz": 1.0 / median, "best_hz": 1.0 / best,
+            "repeats": repeats, "out": out}
+
+
+def max_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+# ---------------------------------------------------------------------------------------------
+# measurements
+# ---------------------------------------------------------------------------------------------
+
+def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
+    """Sections 1-4: planner calls, dense vs sparse, solver, Jacobians."""
+    import jax.numpy as jnp
+
+    import trajgen
+    from trajgen.engine.planner import Variant
+    from trajgen.model.predict import predict_params
+
+    r: dict = {}
+    n = pool[0].shape[0]
+    plain = Variant(num_samples=NUM_SAMPLES)
+    r["bucket"] = planner.run_bucket(pool[0], plain)[1]
+
+    # 1. the paper's benchmark
+    r["run_bucket"] = timed(lambda g: planner.run_bucket(g, plain), pool, reps["fast"])
+    r["generate"] = timed(lambda g: planner.generate(g, num_samples=NUM_SAMPLES), pool,
+                          reps["fast"])
+    r["params_only"] = timed(lambda g: planner.run_bucket(g, Variant(num_samples=0)), pool,
+                             reps["fast"])
+    weights, config = planner.weights, planner.config
+    net_fn = build_network_plan_fn(config, predict_params, 0)
+    r["network_only"] = timed(lambda g: blocking(net_fn, weights, jnp.asarray(g)), pool,
+                              reps["fast"])
+    params0 = np.asarray(r["params_only"]["out"][0]["params"])
+    states_fn = build_states_fn(NUM_SAMPLES)
+    r["states_only"] = timed(lambda g: blocking(states_fn, jnp.asarray(params0)), pool,
+                             reps["fast"])
+    r["rss_sparse_mib"] = max_rss_mib()
+
+    # 4. Jacobians
+    r["jacobians"] = timed(lambda g: planner.run_bucket(g, Variant(NUM_SAMPLES, jacobians=True)),
+                           pool, reps["jac"])
+
+    # 3. exact solver vs the network, to the residual each reaches
+    r["solve"] = timed(lambda g: trajgen.solve(g.astype(np.float64)), pool, reps["solve"])
+    solve_sets = pool[: reps["solve"]]
+    solved = [trajgen.solve(g.astype(np.float64)) for g in solve_sets]
+    r["solve_converged"] = float(np.mean([s.converged.mean() for s in solved]))
+    r["solve_residual_max"] = max(float(s.residual.max()) for s in solved)
+    r["solve_iterations"] = float(np.mean([s.iterations.mean() for s in solved]))
+    r["solve_error_max"] = max(float(true_endpoint_error(g.astype(np.float64), s.params).max())
+                               for g, s in zip(solve_sets, solved))
+    check_sets = pool[: max(reps["solve"], 10)]
+    raw = [planner.run_bucket(g, Variant(num_samples=0))[0]["params"] for g in check_sets]
+    raw_err = np.concatenate([true_endpoint_error(g.astype(np.float64), p.astype(np.float64))
+                              for g, p in zip(check_sets, raw)])
+    r["raw_error_mean"], r["raw_error_max"] = float(raw_err.mean()), float(raw_err.max())
+    r["refine"] = {}
+    for k in range(1, MAX_REFINE_TRY + 1):
+        variant = Variant(num_samples=0, refine_steps=k)
+        params = [planner.run_bucket(g, variant)[0]["params"] for g in check_sets]
+        err = np.concatenate([true_endpoint_error(g.astype(np.float64), p.astype(np.float64))
+                              for g, p in zip(check_sets, params)])
+        r["refine"][k] = {"error_max": float(err.max()), "error_mean": float(err.mean()),
+                          "over": int((err > REFINE_TARGET).sum())}
+        print(f"  refine_steps={k}: max endpoint error {err.max():.2e} "
+              f"({int((err > REFINE_TARGET).sum())} of {err.size} above {REFINE_TARGET:g})",
+              flush=True)
+        if err.max() <= REFINE_TARGET:
+            r["refine_k"] = k
+            break
+    else:
+        r["refine_k"] = None
+    k = r["refine_k"] or MAX_REFINE_TRY  # time the last one tried when none reached the target
+    r["refined"] = timed(lambda g: planner.run_bucket(g, Variant(num_samples=0, refine_steps=k)),
+                         pool, reps["fast"])
+    r["refined_states"] = timed(
+        lambda g: planner.run_bucket(g, Variant(num_samples=NUM_SAMPLES, refine_steps=k)), pool,
+        reps["fast"])
+    r["refine_timed_k"] = k
+
+    # 2. dense vs sparse, the same composition (network -> params -> 100 states)
+    sparse_fn = build_network_plan_fn(config, predict_params, NUM_SAMPLES)
+    dense_fn = build_network_plan_fn(config, dense_predict_params, NUM_SAMPLES)
+    dense_net_fn = build_network_plan_fn(config, dense_predict_params, 0)
+    r["sparse_plan"] = timed(lambda g: blocking(sparse_fn, weights, jnp.asarray(g)), pool,
+                             reps["fast"])
+    r["dense_plan"] = timed(lambda g: blocking(dense_fn, weights, jnp.asarray(g)), pool,
+                            reps["dense"])
+    r["dense_network"] = timed(lambda g: blocking(dense_net_fn, weights, jnp.asarray(g)), pool,
+                               reps["dense"])
+    sp = blocking(sparse_fn, weights, jnp.asarray(pool[0]))[0]
+    de = blocking(dense_fn, weights, jnp.asarray(pool[0]))[0]
+    r["dense_sparse_diff"] = float(np.abs(sp - de).max())
+    r["rss_all_mib"] = max_rss_mib()
+    r["n"] = n
+    for value in r.values():
+        if isinstance(value, dict):
+            value.pop("out", None)
+    return r
+
+
+def measure_engine(planner, pool: list[np.ndarray], requests_per_caller: int) -> dict:
+    """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1."""
+    from trajgen.engine.batcher import BatcherConfig
+    from trajgen.engine.engine import Engine
+    from trajgen.engine.planner import Variant
+    from trajgen.errors import TrajgenError
+
+    variant = Variant(num_samples=NUM_SAMPLES)
+    goals = np.concatenate(pool)  # every caller takes its own rows
+
+    async def run(config: BatcherConfig) -> dict:
+        engine = Engine(planner, config, warmup_variants=(variant,))
+        await engine.start()
+        latencies: list[float] = []
+        errors: list[str] = []
+        batch_rows: list[int] = []
+        compute_ms: list[float] = []
+
+        async def caller(c: int, count: int, record: bool) -> None:
+            for i in range(count):
+                row = goals[(c * count + i) % len(goals)][None]
+                t0 = time.perf_counter()
+                try:
+                    _, timing = await engine.generate(row, variant, timeout_s=ENGINE_TIMEOUT_S)
+                except TrajgenError as exc:
+                    errors.append(type(exc).__name__)
+                    continue
+                if record:
+                    latencies.append(time.perf_counter() - t0)
+                    batch_rows.append(timing.batch_rows)
+                    compute_ms.append(timing.compute_ms)
+
+        try:
+            await asyncio.gather(*(caller(c, 2, False) for c in range(CALLERS)))  # warm-up
+            errors.clear()
+            batches_before = engine.batcher.stats().batches
+            t0 = time.perf_counter()
+            await asyncio.gather(*(caller(c, requests_per_caller, True) for c in range(CALLERS)))
+            wall = time.perf_counter() - t0
+            batches = engine.batcher.stats().batches - batches_before
+        finally:
+            await engine.stop()
+        lat = np.array(latencies)
+        return {"goals_per_s": len(lat) / wall, "wall_s": wall, "requests": len(lat),
+                "errors": len(errors), "p50_ms": float(np.percentile(lat, 50) * 1e3),
+                "p99_ms": float(np.percentile(lat, 99) * 1e3),
+                "mean_batch_rows": float(np.mean(batch_rows)), "batches": batches,
+                # A 1-goal request's compute_ms is its batch's device time: averaged over the
+                # requests it is the row-weighted mean batch time, close to the plain mean here
+                # (batches are all about the same size).
+                "batch_ms": float(np.mean(compute_ms)),
+                "device_busy": batches * float(np.mean(compute_ms)) / 1e3 / wall}
+
+    batched = BatcherConfig(max_batch_rows=ENGINE_MAX_BATCH_ROWS, max_delay_s=ENGINE_MAX_DELAY_S)
+    single = BatcherConfig(max_batch_rows=1, max_delay_s=ENGINE_MAX_DELAY_S)
+    return {"batched": asyncio.run(run(batched)), "single": asyncio.run(run(single))}
+
+
+COLD_START = r"""
+import json, resource, time
+t0 = time.perf_counter()
+from trajgen.engine.planner import Planner, Variant
+import numpy as np
+t1 = time.perf_counter()
+planner = Planner.load()
+t2 = time.perf_counter()
+planner.warmup([Variant()])
+t3 = time.perf_counter()
+rss_ready = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+from trajgen.offline.evaluate import set_p
+goals = set_p().astype(np.float32)
+compiles = planner.compiles
+for _ in range(20):
+    planner.run_bucket(goals, Variant())
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "warmup_s": t3 - t2,
+                  "ready_s": t3 - t1, "buckets": list(planner.buckets),
+                  "compiles": compiles, "recompiles": planner.compiles - compiles,
+                  "rss_ready_mib": rss_ready,
+                  "rss_serving_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+"""
+
+
+def measure_cold_start() -> dict:
+    """Section 6: a fresh interpreter, Planner.load() then warm-up of every bucket."""
+    out = subprocess.run([sys.executable, "-c", COLD_START], cwd=ROOT, check=True,
+                         capture_output=True, text=True, timeout=300)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------------------------------------
+# report
+# ---------------------------------------------------------------------------------------------
+
+def verdict(ok: bool) -> str:
+    return "PASS" if ok else "MISS"
+
+
+def ms(seconds: float) -> str:
+    return f"{seconds * 1e3:.2f} ms"
+
+
+def timing_cell(t: dict) -> str:
+    return (f"{ms(t['median_s'])} ({t['hz']:,.0f} Hz; best {t['best_hz']:,.0f} Hz; "
+            f"{t['repeats']} calls)")
+
+
+def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
+    """(measurement, figure, target, verdict) rows of the table."""
+    n = r["n"]
+    k = r["refine_k"]
+    rows = [
+        (f"1. set P, {n} goals, params + {NUM_SAMPLES} states, `run_bucket` ({r['bucket']} bucket)",
+         timing_cell(r["run_bucket"]), f">= {TARGET_HZ:,.0f} Hz",
+         verdict(r["run_bucket"]["hz"] >= TARGET_HZ)),
+        ("   same through `Planner.generate`", timing_cell(r["generate"]) + "; Python overhead "
+         f"{ms(r['generate']['median_s'] - r['run_bucket']['median_s'])} over `run_bucket`",
+         "", ""),
+        ("   params only (num_samples=0), `run_bucket`", timing_cell(r["params_only"]), "", ""),
+        ("   network alone (`predict_params`, jitted here)", timing_cell(r["network_only"]),
+         "", ""),
+        (f"   {NUM_SAMPLES}-state sampling alone (jitted here)", timing_cell(r["states_only"]),
+         "", ""),
+        ("   vs the paper (230 Hz, RTX 2070 Super)",
+         f"{r['run_bucket']['hz'] / PAPER_HZ:.2f}x the paper's rate", "", ""),
+        (f"2. dense network (all regions) + {NUM_SAMPLES} states, jitted here",
+         timing_cell(r["dense_plan"]), "", ""),
+        (f"   sparse network + {NUM_SAMPLES} states, same composition",
+         timing_cell(r["sparse_plan"]), "", ""),
+        ("   speed ratio sparse / dense (full planner function)",
+         f"{r['dense_plan']['median_s'] / r['sparse_plan']['median_s']:.1f}x",
+         f">= {TARGET_DENSE_RATIO:.0f}x",
+         verdict(r["dense_plan"]["median_s"] / r["sparse_plan"]["median_s"] >= TARGET_DENSE_RATIO)),
+        ("   network alone: dense / sparse",
+         f"{r['dense_network']['median_s'] / r['network_only']['median_s']:.1f}x "
+         f"(dense {ms(r['dense_network']['median_s'])}); max abs(dense - sparse) of the params "
+         f"{r['dense_sparse_diff']:.1e}", "", ""),
+        ("3. `trajgen.solve`, cold, float64", timing_cell(r["solve"])
+         + f"; converged {100 * r['solve_converged']:.1f} %, mean iterations "
+         f"{r['solve_iterations']:.1f}, max residual "
+         f"{r['solve_residual_max']:.1e}, max true endpoint error {r['solve_error_max']:.1e}",
+         "", ""),
+        ("   raw network (params only) vs solve",
+         f"{r['solve']['median_s'] / r['params_only']['median_s']:.1f}x; network endpoint error "
+         f"mean {r['raw_error_mean']:.1e}, max {r['raw_error_max']:.1e}",
+         f">= {TARGET_RAW_VS_SOLVE:.0f}x",
+         verdict(r["solve"]["median_s"] / r["params_only"]["median_s"] >= TARGET_RAW_VS_SOLVE)),
+        (f"   raw network + {NUM_SAMPLES} states vs solve (params only)",
+         f"{r['solve']['median_s'] / r['run_bucket']['median_s']:.1f}x", "", ""),
+        (f"   network + refine_steps={r['refine_timed_k']} (params only)"
+         + ("" if k else f", no k <= {MAX_REFINE_TRY} reached {REFINE_TARGET:g}"),
+         timing_cell(r["refined"]) + f"; max endpoint error "
+         f"{r['refine'][r['refine_timed_k']]['error_max']:.1e}",
+         f"all errors <= {REFINE_TARGET:g}", verdict(k is not None)),
+        ("   network + refinement vs solve",
+         f"{r['solve']['median_s'] / r['refined']['median_s']:.1f}x",
+         f">= {TARGET_REFINED_VS_SOLVE:.0f}x",
+         verdict(k is not None
+                 and r["solve"]["median_s"] / r["refined"]["median_s"] >= TARGET_REFINED_VS_SOLVE)),
+        (f"   network + refinement + {NUM_SAMPLES} states", timing_cell(r["refined_states"]),
+         "", ""),
+        (f"4. jacobians=True, {NUM_SAMPLES} states", timing_cell(r["jacobians"]), "", ""),
+        ("   cost relative to the plain call",
+         f"{r['jacobians']['median_s'] / r['run_bucket']['median_s']:.2f}x",
+         f"<= {TARGET_JACOBIAN_COST:.0f}x",
+         verdict(r["jacobians"]["median_s"] / r["run_bucket"]["median_s"] <= TARGET_JACOBIAN_COST)),
+    ]
+    b, s = e["batched"], e["single"]
+    for name, x, label in (("batched", b, f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}"),
+                           ("single", s, "max_batch_rows=1")):
+        rows.append((f"5. Engine, {CALLERS} callers x 1-goal requests, {label}"
+                     if name == "batched" else f"   Engine, same load, {label}",
+                     f"{x['goals_per_s']:,.0f} goals/s; p50 {x['p50_ms']:.2f} ms, p99 "
+                     f"{x['p99_ms']:.2f} ms; {x['requests']:,} requests, {x['errors']} errors; "
+                     f"{x['batches']:,} batches, mean {x['mean_batch_rows']:.1f} rows and "
+                     f"{x['batch_ms']:.2f} ms device time each; device busy "
+                     f"{100 * x['device_busy']:.0f} % of the wall time", "", ""))
+    rows.append(("   throughput ratio batched / max_batch_rows=1",
+                 f"{b['goals_per_s'] / s['goals_per_s']:.1f}x", f">= {TARGET_BATCHING:.0f}x",
+                 verdict(b["goals_per_s"] / s["goals_per_s"] >= TARGET_BATCHING)))
+    rows += [
+        ("6. cold start (fresh process): `Planner.load()` + warm-up of every bucket "
+         f"{tuple(cold['buckets'])}",
+         f"{cold['ready_s']:.2f} s (load {cold['load_s']:.2f} s, warm-up {cold['warmup_s']:.2f} s; "
+         f"`import` before it {cold['import_s']:.2f} s; {cold['compiles']} compiles, "
+         f"{cold['recompiles']} after)", "", ""),
+        ("   peak RSS of that process",
+         f"{cold['rss_ready_mib']:.0f} MiB ready, {cold['rss_serving_mib']:.0f} MiB after 20 "
+         "set-P calls", "", ""),
+        ("   peak RSS of this benchmark",
+         f"{r['rss_sparse_mib']:.0f} MiB before the dense runs, {r['rss_all_mib']:.0f} MiB after",
+         "", ""),
+    ]
+    return rows
+
+
+def reading(r: dict, e: dict) -> str:
+    """Where the time goes, in words, from the figures of this run."""
+    call, net, states = (r[k]["median_s"] for k in ("run_bucket", "network_only", "states_only"))
+    b = e["batched"]
+    lines = [
+        f"- Of the median {ms(call)} 500-goal call, the network alone takes {ms(net)} "
+        f"({100 * net / call:.0f} %) and sampling {NUM_SAMPLES} states alone {ms(states)} "
+        f"({100 * states / call:.0f} %); the rest (endpoint error, flags, padding to "
+        f"{r['bucket']}, copies to numpy) is about {ms(max(call - net - states, 0.0))}. With "
+        f"num_samples=0 the call still samples 2 states for the endpoint error: "
+        f"{ms(r['params_only']['median_s'])}.",
+        f"- Set P is an easy set for the solver (kappa0 = 0, |theta| <= 0.3 plus noise, no goal "
+        f"near the domain's edges): {100 * r['solve_converged']:.1f} % converge, in "
+        f"{r['solve_iterations']:.1f} Newton iterations on average, {ms(r['solve']['median_s'])} "
+        "for 500 goals. The solver benchmark above times it on wide random goals instead.",
+        f"- Batched, the device is busy {100 * b['device_busy']:.0f} % of the wall time "
+        f"({b['batch_ms']:.2f} ms per {b['mean_batch_rows']:.0f}-row batch)"
+        + ("; the per-request Python path on the event loop (validation, submit, futures, "
+           "metrics), not the device, bounds the batched throughput."
+           if b["device_busy"] < 0.5 else "."),
+    ]
+    return "\n".join(lines)
+
+
+def format_table(rows: list[tuple[str, str, str, str]]) -> str:
+    lines = ["| measurement | figure | target | result |", "|---|---|---|---|"]
+    lines += [f"| {m} | {f} | {t} | {v} |" for m, f, t, v in rows]
+    return "\n".join(lines)
+
+
+def write_section(text: str) -> None:
+    """bench_solver.write_section for this benchmark's heading (it reads the module's SECTION)."""
+    saved = bench_solver.SECTION
+    try:
+        bench_solver.SECTION = SECTION
+        bench_solver.write_section(text)
+    finally:
+        bench_solver.SECTION = saved
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats (a fast check run)")
+    ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    reps = QUICK if args.quick else FULL
+
+    revision = source_revision()  # before the runs: the code that is imported and timed
+    load = os.getloadavg()[0]
+    t_start = time.perf_counter()
+    from trajgen.engine.planner import Planner
+
+    print("cold start in a subprocess ...", flush=True)
+    cold = measure_cold_start()
+    pool = noisy_set_p(reps["pool"])
+    planner = Planner.load()
+    print("in-process measurements ...", flush=True)
+    r = measure_in_process(planner, pool, reps)
+    print("engine ...", flush=True)
+    e = measure_engine(planner, pool, reps["requests"])
+    load_end = os.getloadavg()[0]
+    elapsed = time.perf_counter() - t_start
+
+    info = machine()
+    info["source"] = revision
+    table = format_table(build_rows(r, e, cold))
+    print()
+    print(table)
+    print()
+    print(reading(r, e))
+    misses = [row[0].strip() for row in build_rows(r, e, cold) if row[3] == "MISS"]
+    print(f"\n{len(misses)} MISS" + (": " + "; ".join(misses) if misses else ""))
+
+    date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    busy = load > (info["cpu_count"] or 1) or load_end > (info["cpu_count"] or 1)
+    section = f"""{SECTION}
+
+The paper's speed benchmark redone on this machine, with the comparisons it left out: the dense
+network it evaluates against the sparse one `trajgen` serves, the network against the exact
+solver (raw and refined to the solver's accuracy), the Jacobians' cost, micro-batching in the
+engine, and start-up. Written by `bench/bench_planner.py` (its docstring gives the method).
+
+- Command: `{command_line()}`
+- Date: {date}; the whole run took {elapsed:.0f} s
+- Source: {info['source']}
+- Machine: {info['platform']}, Python {info['python']}, os.cpu_count() = {info['cpu_count']},
+  CPU "{info['cpu_model']}"; 1-minute load average {load:.1f} when the run started and
+  {load_end:.1f} when it ended (the machine is shared with other work{
+      "; the load was above the core count, so treat the figures as +-30 %" if busy else
+      "; with a load above the core count, treat figures as +-30 %"})
+- jax {info['jax']} (backend: {info['jax_backend']}), numpy {info['numpy']},
+  OPENBLAS_NUM_THREADS {info['openblas']}
+- Goals: set P (x linspace(2, 6, 10), y linspace(-4, 4, 10), theta linspace(-0.3, 0.3, 5),
+  kappa0 = kappa_f = 0; 500 goals), a fresh noisy copy per call (N(0, {NOISE_XY_M}) m on x and y,
+  N(0, {NOISE_THETA_RAD}) rad on theta, seed {SEED}, drawn ahead of time, rounded to float32; the
+  solver gets the same float32 values in float64), {len(pool)} copies cycled.
+- Timing: `time.perf_counter` around each call, which returns numpy arrays (so it waits for the
+  result); one untimed warm-up call first (compilation). Figures are the median call ("Hz" =
+  calls per second = 1 / median; each call plans all 500 goals); the best call is in brackets.
+  Ratios use medians.
+- Dense vs sparse: both the same composition jitted in the benchmark (network -> params ->
+  {NUM_SAMPLES} states); dense evaluates all {planner.config.num_regions} regions for every input,
+  sparse the {planner.config.num_neighbours} nearest.
+- Solver comparison: `trajgen.solve` is float64 with tolerance 1e-6 on its own quadrature, cold
+  from its initial guess (plus its fallback starts when needed). Endpoint errors are max over x, y
+  (m) and theta (rad), measured independently with a 256-node Gauss-Legendre quadrature in
+  float64 on the params each method returns. Refinement: the smallest refine_steps in
+  1..{MAX_REFINE_TRY} whose errors are all <= {REFINE_TARGET:g} on the first
+  {max(reps['solve'], 10)} noisy copies (refine_steps=k: {', '.join(
+      f"{kk}: max {v['error_max']:.1e}" for kk, v in r['refine'].items())}).
+- Engine: {CALLERS} asyncio tasks, each sending {reps['requests']} sequential 1-goal requests
+  (Variant(num_samples={NUM_SAMPLES})), all at once, after an untimed round of 2 each; goals/s
+  over the wall time of the timed round; latency per request as the caller sees it.
+  BatcherConfig(max_batch_rows={ENGINE_MAX_BATCH_ROWS} or 1, max_delay_s={ENGINE_MAX_DELAY_S}),
+  timeout {ENGINE_TIMEOUT_S:g} s; buckets {planner.buckets}.
+- Cold start: a fresh `python -c` process; `Planner.load()` through `warmup([Variant()])` (every
+  bucket compiled), RSS from `resource.getrusage` (ru_maxrss).
+
+{table}
+
+{reading(r, e)}
+"""
+    if not args.no_doc:
+        write_section(section)
+        print(f"\nwrote the section to {DOC.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

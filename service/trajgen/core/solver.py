@@ -71,8 +71,9 @@ PASS_ITERATIONS = (5, 3, 3, 4, 6, 9)
 # five times over; goals a fallback rescues converge in well under this (measured).
 FALLBACK_ITERATIONS = 20
 # Converged goals whose spiral is longer than this many times the straight distance are retried
-# from the fallback guesses too: about half of them have a shorter solution (measured on the
-# paper's grid), and the shortest is what a planner wants and what keeps a LUT on one branch.
+# from SHORTER_FALLBACKS too: about half of them have a shorter solution (measured on the paper's
+# grid, 90 % of those from the straight start), and the shortest is what a planner wants and what
+# keeps a LUT on one branch.
 RETRY_LENGTH_RATIO = 2.0
 # The working quadrature is exact to round-off when the heading turns at most this much per panel
 # (8-point Gauss-Legendre: 2.5 rad -> ~1e-15); converged goals beyond it are re-checked with a
@@ -199,6 +200,11 @@ GUESSES = (
     *(_stretched_guess(f) for f in (1.6, 2.4)),
     *(_straight_guess(r) for r in (2.0, 3.0)),
 )
+
+
+# Indices into GUESSES: every fallback for goals that failed, the straight start for long answers.
+FALLBACKS = tuple(range(1, len(GUESSES)))
+SHORTER_FALLBACKS = (1,)
 
 
 def params_from(goal: Array, z: Array) -> Array:
@@ -452,10 +458,12 @@ def solve(
             goal_rows, np.zeros(n, np.int32), max_iterations, tolerance)
         converged = status == Status.CONVERGED
         long = converged & (z[:, 2] > RETRY_LENGTH_RATIO * np.hypot(goal_rows[:, 0], goal_rows[:, 1]))
-        retry = np.flatnonzero(~converged | long)
-        if retry.size and len(GUESSES) > 1:
-            _try_fallbacks(goal_rows, retry, z, residual, status, iterations,
-                           min(max_iterations, FALLBACK_ITERATIONS), tolerance)
+        budget = min(max_iterations, FALLBACK_ITERATIONS)
+        for rows, guesses in ((np.flatnonzero(~converged), FALLBACKS),
+                              (np.flatnonzero(long), SHORTER_FALLBACKS)):
+            if rows.size and guesses:
+                _try_fallbacks(goal_rows, rows, np.asarray(guesses, np.int32), z, residual, status,
+                               iterations, budget, tolerance)
         feasible = _verify(goal_rows, z, residual, status, iterations, tolerance, vehicle)
         params = np.column_stack([goal_rows[:, 3], z[:, 0], z[:, 1], goal_rows[:, 4], z[:, 2]])
         converged = status == Status.CONVERGED
@@ -463,16 +471,16 @@ def solve(
                        converged & feasible)
 
 
-def _try_fallbacks(goals: np.ndarray, retry: np.ndarray, z: np.ndarray, residual: np.ndarray,
-                   status: np.ndarray, iterations: np.ndarray, max_iterations: int,
-                   tolerance: float) -> None:
-    """Solve `retry` goals from every fallback guess; keep, in place, each goal's best answer.
+def _try_fallbacks(goals: np.ndarray, retry: np.ndarray, fallbacks: np.ndarray, z: np.ndarray,
+                   residual: np.ndarray, status: np.ndarray, iterations: np.ndarray,
+                   max_iterations: int, tolerance: float) -> None:
+    """Solve `retry` goals from the `fallbacks` guesses (indices into GUESSES) in one batch; keep,
+    in place, each goal's best answer.
 
     Best: the shortest converged spiral among the current answer and the fallbacks' (so the
     solution map stays on one branch, the one a planner wants); where none converged, the smallest
     residual.
     """
-    fallbacks = np.arange(1, len(GUESSES), dtype=np.int32)
     rows = np.repeat(retry, len(fallbacks))
     zf, rf, sf, itf = _newton_in_passes(goals[rows], np.tile(fallbacks, retry.size), max_iterations,
                                         tolerance)

@@ -7,7 +7,9 @@ are drawn ahead of time, rounded to float32, and every method gets the same copi
 cost is timed and the float64 solver sees exactly the goals the float32 planner sees).
 
 Measured (each with `time.perf_counter` around a call that returns numpy arrays, so it blocks
-until the result is ready; one untimed warm-up call first, which compiles the shape):
+until the result is ready; one untimed warm-up call first, which compiles the shape; the calls
+of 1-4 are timed interleaved, round-robin on the same fresh goal set per round, so that load
+from other work on a shared machine falls on all of them alike):
   1. `Planner.run_bucket` (the compiled call, 500 goals padded to the 512 bucket) with params and
      100 states per trajectory, in calls per second ("Hz"); the same through `Planner.generate`
      (validation and splitting in Python); with num_samples=0 (params only); and, to split the
@@ -52,7 +54,6 @@ import bench_solver  # noqa: E402
 from bench_solver import (  # noqa: E402
     DOC,
     ROOT,
-    best_time,
     command_line,
     machine,
     source_revision,
@@ -84,7 +85,9 @@ TARGET_REFINED_VS_SOLVE = 5.0
 TARGET_JACOBIAN_COST = 4.0  # at most
 TARGET_BATCHING = 10.0
 
-# (repeats of fast calls, of slow calls (solve), of dense calls, requests per engine caller)
+# Timed calls: rounds of the interleaved loop ("fast": every fast call runs once per round), how
+# often the slow ones run in them (solve, dense, jac), 1-goal requests per engine caller, and how
+# many noisy copies of set P there are (one per round).
 FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "requests": 20, "pool": 200}
 QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "requests": 5, "pool": 30}
 
@@ -149,123 +152,137 @@ def blocking(fn, *args):
     return [None if a is None else np.asarray(a) for a in outs]
 
 
-def cycle(pool: list[np.ndarray]):
-    """An endless iterator over the noisy goal sets (a fresh set per call)."""
-    while True:
-        yield from pool
+def timed_interleaved(calls: dict, pool: list[np.ndarray], rounds: int) -> dict[str, dict]:
+    """Time several calls round-robin, so that they all see the same load on a shared machine.
 
+    In round i (0 .. rounds - 1) every call whose stride divides i runs once on the fresh goal
+    set pool[i % len(pool)], each timed on its own. Warm the calls up (compile) before this.
 
-def timed(fn, pool: list[np.ndarray], repeats: int) -> dict:
-    """Warm up on pool[0], then time `fn(goals)` on `repeats` fresh goal sets.
-
+    Args:
+      calls: name -> (fn(goals), stride); a slow call gets a stride above 1 and runs less often.
+      pool: noisy goal sets, `(500, 5)` float32 each.
+      rounds: number of rounds.
     Returns:
-      dict: median_s, best_s, hz (1 / median), best_hz, repeats, out (the last output).
+      name -> dict median_s, best_s, hz (1 / median), best_hz, repeats.
     """
-    fn(pool[0])
-    sets = cycle(pool)
-    best, times, out = best_time(lambda: fn(next(sets)), repeats)
-    median = float(np.median(times))
-    return {"median_s": median, "best_s": best, "hz": 1.0 / median, "best_hz": 1.0 / best,
-            "repeats": repeats, "out": out}
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for i in range(rounds):
+        goals = pool[i % len(pool)]
+        for name, (fn, stride) in calls.items():
+            if i % stride == 0:
+                t0 = time.perf_counter()
+                fn(goals)
+                times[name].append(time.perf_counter() - t0)
+    out = {}
+    for name, ts in times.items():
+        median, best = float(np.median(ts)), min(ts)
+        out[name] = {"median_s": median, "best_s": best, "hz": 1.0 / median,
+                     "best_hz": 1.0 / best, "repeats": len(ts)}
+    return out
 
 
 def max_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
+def endpoint_error_of(goal_sets: list[np.ndarray], params: list[np.ndarray]) -> np.ndarray:
+    """Independent max |endpoint - goal| of every goal (float64 quadrature), concatenated."""
+    return np.concatenate([true_endpoint_error(g.astype(np.float64), p.astype(np.float64))
+                           for g, p in zip(goal_sets, params)])
+
+
 # ---------------------------------------------------------------------------------------------
 # measurements
 # ---------------------------------------------------------------------------------------------
 
+def check_accuracy(planner, pool: list[np.ndarray], reps: dict) -> dict:
+    """Untimed: the solver's residuals, the raw network's errors and the refine_steps needed."""
+    import trajgen
+    from trajgen.engine.planner import Variant
+
+    r: dict = {}
+    solve_sets = pool[: reps["solve"]]
+    solved = [trajgen.solve(g.astype(np.float64)) for g in solve_sets]
+    r["solve_converged"] = float(np.mean([s.converged.mean() for s in solved]))
+    r["solve_iterations"] = float(np.mean([s.iterations.mean() for s in solved]))
+    r["solve_residual_max"] = max(float(s.residual.max()) for s in solved)
+    r["solve_error_max"] = float(endpoint_error_of(solve_sets, [s.params for s in solved]).max())
+    check_sets = pool[: max(reps["solve"], 10)]
+    r["check_sets"] = len(check_sets)
+    raw = [planner.run_bucket(g, Variant(num_samples=0))[0]["params"] for g in check_sets]
+    raw_err = endpoint_error_of(check_sets, raw)
+    r["raw_error_mean"], r["raw_error_max"] = float(raw_err.mean()), float(raw_err.max())
+    r["refine"], r["refine_k"] = {}, None
+    for k in range(1, MAX_REFINE_TRY + 1):
+        variant = Variant(num_samples=0, refine_steps=k)
+        err = endpoint_error_of(check_sets, [planner.run_bucket(g, variant)[0]["params"]
+                                             for g in check_sets])
+        over = int((err > REFINE_TARGET).sum())
+        r["refine"][k] = {"error_max": float(err.max()), "error_mean": float(err.mean()),
+                          "over": over}
+        print(f"  refine_steps={k}: max endpoint error {err.max():.2e} ({over} of {err.size} "
+              f"above {REFINE_TARGET:g})", flush=True)
+        if over == 0:
+            r["refine_k"] = k
+            break
+    # Time the last one tried when none reached the target (reported as a MISS).
+    r["refine_timed_k"] = r["refine_k"] or MAX_REFINE_TRY
+    return r
+
+
 def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
-    """Sections 1-4: planner calls, dense vs sparse, solver, Jacobians."""
+    """Sections 1-4: planner calls, dense vs sparse, solver, Jacobians, timed interleaved."""
     import jax.numpy as jnp
 
     import trajgen
     from trajgen.engine.planner import Variant
     from trajgen.model.predict import predict_params
 
-    r: dict = {}
-    n = pool[0].shape[0]
+    r = check_accuracy(planner, pool, reps)
+    k = r["refine_timed_k"]
+    weights, config = planner.weights, planner.config
     plain = Variant(num_samples=NUM_SAMPLES)
     r["bucket"] = planner.run_bucket(pool[0], plain)[1]
-
-    # 1. the paper's benchmark
-    r["run_bucket"] = timed(lambda g: planner.run_bucket(g, plain), pool, reps["fast"])
-    r["generate"] = timed(lambda g: planner.generate(g, num_samples=NUM_SAMPLES), pool,
-                          reps["fast"])
-    r["params_only"] = timed(lambda g: planner.run_bucket(g, Variant(num_samples=0)), pool,
-                             reps["fast"])
-    weights, config = planner.weights, planner.config
+    r["n"] = pool[0].shape[0]
+    params0 = jnp.asarray(planner.run_bucket(pool[0], Variant(num_samples=0))[0]["params"])
     net_fn = build_network_plan_fn(config, predict_params, 0)
-    r["network_only"] = timed(lambda g: blocking(net_fn, weights, jnp.asarray(g)), pool,
-                              reps["fast"])
-    params0 = np.asarray(r["params_only"]["out"][0]["params"])
     states_fn = build_states_fn(NUM_SAMPLES)
-    r["states_only"] = timed(lambda g: blocking(states_fn, jnp.asarray(params0)), pool,
-                             reps["fast"])
-    r["rss_sparse_mib"] = max_rss_mib()
-
-    # 4. Jacobians
-    r["jacobians"] = timed(lambda g: planner.run_bucket(g, Variant(NUM_SAMPLES, jacobians=True)),
-                           pool, reps["jac"])
-
-    # 3. exact solver vs the network, to the residual each reaches
-    r["solve"] = timed(lambda g: trajgen.solve(g.astype(np.float64)), pool, reps["solve"])
-    solve_sets = pool[: reps["solve"]]
-    solved = [trajgen.solve(g.astype(np.float64)) for g in solve_sets]
-    r["solve_converged"] = float(np.mean([s.converged.mean() for s in solved]))
-    r["solve_residual_max"] = max(float(s.residual.max()) for s in solved)
-    r["solve_iterations"] = float(np.mean([s.iterations.mean() for s in solved]))
-    r["solve_error_max"] = max(float(true_endpoint_error(g.astype(np.float64), s.params).max())
-                               for g, s in zip(solve_sets, solved))
-    check_sets = pool[: max(reps["solve"], 10)]
-    raw = [planner.run_bucket(g, Variant(num_samples=0))[0]["params"] for g in check_sets]
-    raw_err = np.concatenate([true_endpoint_error(g.astype(np.float64), p.astype(np.float64))
-                              for g, p in zip(check_sets, raw)])
-    r["raw_error_mean"], r["raw_error_max"] = float(raw_err.mean()), float(raw_err.max())
-    r["refine"] = {}
-    for k in range(1, MAX_REFINE_TRY + 1):
-        variant = Variant(num_samples=0, refine_steps=k)
-        params = [planner.run_bucket(g, variant)[0]["params"] for g in check_sets]
-        err = np.concatenate([true_endpoint_error(g.astype(np.float64), p.astype(np.float64))
-                              for g, p in zip(check_sets, params)])
-        r["refine"][k] = {"error_max": float(err.max()), "error_mean": float(err.mean()),
-                          "over": int((err > REFINE_TARGET).sum())}
-        print(f"  refine_steps={k}: max endpoint error {err.max():.2e} "
-              f"({int((err > REFINE_TARGET).sum())} of {err.size} above {REFINE_TARGET:g})",
-              flush=True)
-        if err.max() <= REFINE_TARGET:
-            r["refine_k"] = k
-            break
-    else:
-        r["refine_k"] = None
-    k = r["refine_k"] or MAX_REFINE_TRY  # time the last one tried when none reached the target
-    r["refined"] = timed(lambda g: planner.run_bucket(g, Variant(num_samples=0, refine_steps=k)),
-                         pool, reps["fast"])
-    r["refined_states"] = timed(
-        lambda g: planner.run_bucket(g, Variant(num_samples=NUM_SAMPLES, refine_steps=k)), pool,
-        reps["fast"])
-    r["refine_timed_k"] = k
-
-    # 2. dense vs sparse, the same composition (network -> params -> 100 states)
     sparse_fn = build_network_plan_fn(config, predict_params, NUM_SAMPLES)
     dense_fn = build_network_plan_fn(config, dense_predict_params, NUM_SAMPLES)
     dense_net_fn = build_network_plan_fn(config, dense_predict_params, 0)
-    r["sparse_plan"] = timed(lambda g: blocking(sparse_fn, weights, jnp.asarray(g)), pool,
-                             reps["fast"])
-    r["dense_plan"] = timed(lambda g: blocking(dense_fn, weights, jnp.asarray(g)), pool,
-                            reps["dense"])
-    r["dense_network"] = timed(lambda g: blocking(dense_net_fn, weights, jnp.asarray(g)), pool,
-                               reps["dense"])
+
+    def every(count: int) -> int:
+        return max(1, reps["fast"] // count)
+
+    calls = {
+        "run_bucket": (lambda g: planner.run_bucket(g, plain), 1),
+        "generate": (lambda g: planner.generate(g, num_samples=NUM_SAMPLES), 1),
+        "params_only": (lambda g: planner.run_bucket(g, Variant(num_samples=0)), 1),
+        "network_only": (lambda g: blocking(net_fn, weights, jnp.asarray(g)), 1),
+        "states_only": (lambda g: blocking(states_fn, params0), 1),
+        "refined": (lambda g: planner.run_bucket(g, Variant(num_samples=0, refine_steps=k)), 1),
+        "refined_states": (lambda g: planner.run_bucket(g, Variant(NUM_SAMPLES, refine_steps=k)),
+                           1),
+        "sparse_plan": (lambda g: blocking(sparse_fn, weights, jnp.asarray(g)), 1),
+        "jacobians": (lambda g: planner.run_bucket(g, Variant(NUM_SAMPLES, jacobians=True)),
+                      every(reps["jac"])),
+        "solve": (lambda g: trajgen.solve(g.astype(np.float64)), every(reps["solve"])),
+        "dense_plan": (lambda g: blocking(dense_fn, weights, jnp.asarray(g)), every(reps["dense"])),
+        "dense_network": (lambda g: blocking(dense_net_fn, weights, jnp.asarray(g)),
+                          every(reps["dense"])),
+    }
+    dense = ("dense_plan", "dense_network")
+    for name, (fn, _) in calls.items():  # warm-up: compile every shape before any timing
+        if name not in dense:
+            fn(pool[0])
+    r["rss_sparse_mib"] = max_rss_mib()
+    for name in dense:
+        calls[name][0](pool[0])
     sp = blocking(sparse_fn, weights, jnp.asarray(pool[0]))[0]
     de = blocking(dense_fn, weights, jnp.asarray(pool[0]))[0]
     r["dense_sparse_diff"] = float(np.abs(sp - de).max())
+    r.update(timed_interleaved(calls, pool, reps["fast"]))
     r["rss_all_mib"] = max_rss_mib()
-    r["n"] = n
-    for value in r.values():
-        if isinstance(value, dict):
-            value.pop("out", None)
     return r
 
 
@@ -384,7 +401,7 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
          timing_cell(r["run_bucket"]), f">= {TARGET_HZ:,.0f} Hz",
          verdict(r["run_bucket"]["hz"] >= TARGET_HZ)),
         ("   same through `Planner.generate`", timing_cell(r["generate"]) + "; Python overhead "
-         f"{ms(r['generate']['median_s'] - r['run_bucket']['median_s'])} over `run_bucket`",
+         f"(median difference) {ms(r['generate']['median_s'] - r['run_bucket']['median_s'])}",
          "", ""),
         ("   params only (num_samples=0), `run_bucket`", timing_cell(r["params_only"]), "", ""),
         ("   network alone (`predict_params`, jitted here)", timing_cell(r["network_only"]),
@@ -543,8 +560,9 @@ def main(argv: list[str] | None = None) -> int:
 
 The paper's speed benchmark redone on this machine, with the comparisons it left out: the dense
 network it evaluates against the sparse one `trajgen` serves, the network against the exact
-solver (raw and refined to the solver's accuracy), the Jacobians' cost, micro-batching in the
-engine, and start-up. Written by `bench/bench_planner.py` (its docstring gives the method).
+solver (raw, and refined until every endpoint error is <= {REFINE_TARGET:g}), the Jacobians'
+cost, micro-batching in the engine, and start-up. Written by `bench/bench_planner.py` (its
+docstring gives the method).
 
 - Command: `{command_line()}`
 - Date: {date}; the whole run took {elapsed:.0f} s
@@ -561,9 +579,11 @@ engine, and start-up. Written by `bench/bench_planner.py` (its docstring gives t
   N(0, {NOISE_THETA_RAD}) rad on theta, seed {SEED}, drawn ahead of time, rounded to float32; the
   solver gets the same float32 values in float64), {len(pool)} copies cycled.
 - Timing: `time.perf_counter` around each call, which returns numpy arrays (so it waits for the
-  result); one untimed warm-up call first (compilation). Figures are the median call ("Hz" =
-  calls per second = 1 / median; each call plans all 500 goals); the best call is in brackets.
-  Ratios use medians.
+  result); one untimed warm-up call of each first (compilation). The calls of sections 1-4 are
+  timed interleaved: {reps['fast']} rounds, each running every fast call once on that round's
+  noisy copy (the solver, the Jacobians and the dense form in every few rounds), so all of them
+  see the same load. Figures are the median call ("Hz" = calls per second = 1 / median; each
+  call plans all 500 goals); the best call is in brackets. Ratios use medians.
 - Dense vs sparse: both the same composition jitted in the benchmark (network -> params ->
   {NUM_SAMPLES} states); dense evaluates all {planner.config.num_regions} regions for every input,
   sparse the {planner.config.num_neighbours} nearest.

@@ -151,6 +151,7 @@ def test_solve_3x3_and_singular_detection():
     ([[1.0, 2.0]], "goals"),
     ([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]], "goals"),
     ("not numbers", "goals"),
+    (np.zeros((0, 5)), "goals"),
 ])
 def test_bad_goals_are_rejected_naming_the_field(bad, field):
     with pytest.raises(InvalidRequest) as info:

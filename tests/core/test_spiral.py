@@ -75,10 +75,11 @@ def test_sampled_states_are_consistent(num_samples):
         np.testing.assert_allclose(states[:, 3], reference_heading(p, states[:, 0]), atol=1e-10)
         np.testing.assert_allclose(states[:, 4], spiral.curvature(pj, jnp.asarray(states[:, 0])),
                                    atol=1e-12)
-        np.testing.assert_allclose(states[-1, 1:4], reference_endpoint(p), atol=1e-8)
-        np.testing.assert_allclose(states[-1, 1:4], spiral.endpoint(pj), atol=1e-8)
+        # the requirement is 1e-6 m for arc lengths up to 20 m
+        np.testing.assert_allclose(states[-1, 1:4], reference_endpoint(p), atol=1e-6)
+        np.testing.assert_allclose(states[-1, 1:4], spiral.endpoint(pj), atol=1e-6)
         mid = states[:, 0]
-        np.testing.assert_allclose(states[:, 1:3], spiral.position(pj, jnp.asarray(mid)), atol=1e-8)
+        np.testing.assert_allclose(states[:, 1:3], spiral.position(pj, jnp.asarray(mid)), atol=1e-6)
 
 
 def test_sample_states_rejects_fewer_than_two():

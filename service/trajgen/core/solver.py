@@ -124,9 +124,9 @@ def as_goal_array(goals: object, *, dtype: type = np.float64) -> np.ndarray:
         raise InvalidRequest(f"goals must be numbers: {exc}", field="goals") from exc
     if arr.ndim == 1:
         arr = arr[None, :]
-    if arr.ndim != 2 or not MIN_GOAL_COLUMNS <= arr.shape[1] <= len(GOAL_COLUMNS):
+    if arr.ndim != 2 or not MIN_GOAL_COLUMNS <= arr.shape[1] <= len(GOAL_COLUMNS) or not len(arr):
         raise InvalidRequest(
-            f"goals must have shape (n, 3..5) with columns {','.join(GOAL_COLUMNS)}; "
+            f"goals must have shape (n, 3..5), n >= 1, with columns {','.join(GOAL_COLUMNS)}; "
             f"got {arr.shape}", field="goals")
     bad = ~np.isfinite(arr)
     if bad.any():

@@ -268,12 +268,12 @@ def run_size(n: int, repeats: int) -> dict:
 
     # Untimed diagnostic: trajgen.solve from its first initial guess only (no fallback starts),
     # the same start as the numpy baseline.
-    saved = jsolver.FALLBACKS, jsolver.SHORTER_FALLBACKS
+    saved = jsolver.FALLBACK_STAGES, jsolver.SHORTER_FALLBACKS
     try:
-        jsolver.FALLBACKS, jsolver.SHORTER_FALLBACKS = (), ()
+        jsolver.FALLBACK_STAGES, jsolver.SHORTER_FALLBACKS = (), ()
         res_j1 = solve(goals)
     finally:
-        jsolver.FALLBACKS, jsolver.SHORTER_FALLBACKS = saved
+        jsolver.FALLBACK_STAGES, jsolver.SHORTER_FALLBACKS = saved
 
     conv_j = res_j.converged
     conv_n_raw = res_n["converged"]

@@ -72,8 +72,7 @@ PASS_ITERATIONS = (5, 3, 3, 4, 6, 9)
 FALLBACK_ITERATIONS = 20
 # Converged goals whose spiral is longer than this many times the straight distance are retried
 # from SHORTER_FALLBACKS too: about half of them have a shorter solution (measured on the paper's
-# grid, 90 % of those from the straight start), and the shortest is what a planner wants and what
-# keeps a LUT on one branch.
+# grid), and the shortest is what a planner wants and what keeps a LUT on one branch.
 RETRY_LENGTH_RATIO = 2.0
 # The working quadrature is exact to round-off when the heading turns at most this much per panel
 # (8-point Gauss-Legendre: 2.5 rad -> ~1e-15); converged goals beyond it are re-checked with a
@@ -205,9 +204,10 @@ GUESSES = (
 # Indices into GUESSES tried on the goals still failing, stage by stage: the straight start rescues
 # 57 % of the first guess's failures on the paper's domain, all the others together 6 % more
 # (measured on 40,000 random goals), so they only see what the straight start left. Long answers
-# are retried from the straight start only.
+# are retried from every fallback: a LUT built with the straight start alone keeps more loops and
+# trains to a 3x larger error (measured).
 FALLBACK_STAGES = ((1,), tuple(range(2, len(GUESSES))))
-SHORTER_FALLBACKS = (1,)
+SHORTER_FALLBACKS = tuple(range(1, len(GUESSES)))
 
 
 def params_from(goal: Array, z: Array) -> Array:

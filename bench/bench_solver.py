@@ -479,7 +479,7 @@ typically miss the true goal by 1e-6 to 1e-3 m, most for long spirals), while tr
 {details}
 
 trajgen status codes: 0 converged, 1 max iterations, 2 stalled, 3 singular, 4 not finite,
-5 bad length (sf <= 0 or sf > 4 d).
+5 bad length (sf <= 0 or sf > 4 d), 6 unresolved (curls too fast for the verification quadrature).
 """
     if not args.no_doc:
         write_section(section)

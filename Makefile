@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test bench lut model evaluate clean
+.PHONY: install serve test bench lut model evaluate proto clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ install: $(STAMP)
 
 serve: $(STAMP)
 	$(VENV)/bin/trajgen serve
+
+# Regenerate the committed gRPC code from protos/ (tests/transports/test_grpc.py checks it).
+proto: $(STAMP)
+	$(PY) -m trajgen.transports.proto.generate
 
 test: $(STAMP)
 	$(PY) -m pytest

@@ -29,10 +29,19 @@ def test_every_subcommand_has_help():
         assert info.value.code == 0
 
 
-@pytest.mark.parametrize("name", ["serve", "bench"])
-def test_unbuilt_subcommands_say_so_and_fail(name, capsys):
-    assert main([name]) == 1
+def test_unbuilt_subcommands_say_so_and_fail(capsys):
+    assert main(["bench"]) == 1
     assert "not implemented yet" in capsys.readouterr().err
+
+
+def test_serve_help_names_its_flags(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["serve", "--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    for flag in ("--host", "--http-port", "--grpc-port", "--model", "--max-queue-rows",
+                 "TRAJGEN_API_TOKEN"):
+        assert flag in out
 
 
 def test_solve_writes_the_documented_columns(tmp_path, capsys):

@@ -139,6 +139,59 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve_overrides(args: argparse.Namespace) -> dict:
+    """Settings from the flags that were given (the rest come from TRAJGEN_* or defaults)."""
+    out: dict = {}
+    for flag, key in (("host", "host"), ("model", "model"), ("drain_grace_s", "drain_grace_s")):
+        if getattr(args, flag) is not None:
+            out[key] = getattr(args, flag)
+    groups = {"http": {"port": args.http_port, "cors_origins": args.cors_origin},
+              "grpc": {"port": args.grpc_port},
+              "batcher": {"max_batch_rows": args.max_batch_rows, "max_delay_s": args.max_delay_s,
+                          "max_queue_rows": args.max_queue_rows,
+                          "default_timeout_s": args.default_timeout_s}}
+    for group, values in groups.items():
+        given = {k: v for k, v in values.items() if v is not None}
+        if given:
+            out[group] = given
+    return out
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from pydantic import ValidationError
+
+    from trajgen.config import Settings
+    from trajgen.engine.planner import Planner
+    from trajgen.transports.service import Ports, run_service
+
+    try:
+        settings = Settings(**_serve_overrides(args))
+    except ValidationError as exc:
+        raise InvalidRequest(f"bad settings: {exc}") from None
+    planner = Planner.load(settings.model)
+
+    def on_ports(ports: Ports, engine: object) -> None:
+        print(f"trajgen serve: REST on http://{settings.host}:{ports.http}, gRPC on "
+              f"{settings.host}:{ports.grpc}; warming up", file=sys.stderr, flush=True)
+
+    def on_ready() -> None:
+        print("trajgen serve: ready", file=sys.stderr, flush=True)
+
+    async def serve() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        await run_service(settings, planner, stop=stop, on_ports=on_ports, on_ready=on_ready)
+
+    asyncio.run(serve())
+    print("trajgen serve: drained, exiting", file=sys.stderr, flush=True)
+    return 0
+
+
 def _not_yet(issue: int, what: str):
     def run(args: argparse.Namespace) -> int:
         print(f"trajgen {args.command}: not implemented yet ({what}; tracked in issue #{issue})",
@@ -168,9 +221,26 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"trajgen {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("serve", help="run the REST + gRPC planning service",
-                       description="Run the planning service (REST and gRPC) on the bundled model.")
-    p.set_defaults(run=_not_yet(5, "the REST/gRPC service"))
+    p = sub.add_parser(
+        "serve", help="run the REST + gRPC planning service",
+        description="Run the planning service (REST and gRPC, one process, one engine) on the "
+                    "bundled model or --model. Every setting can also come from TRAJGEN_* "
+                    "environment variables (nested groups with __, e.g. TRAJGEN_HTTP__PORT, "
+                    "TRAJGEN_BATCHER__MAX_QUEUE_ROWS); TRAJGEN_API_TOKEN turns bearer-token auth "
+                    "on. Flags win over the environment. SIGTERM/SIGINT: readiness 503, health "
+                    "NOT_SERVING, queued work finishes, exit 0.")
+    p.add_argument("--host", help="bind address (default 0.0.0.0)")
+    p.add_argument("--http-port", type=int, help="REST port (default 8000; 0 = any free port)")
+    p.add_argument("--grpc-port", type=int, help="gRPC port (default 50051; 0 = any free port)")
+    p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    p.add_argument("--max-batch-rows", type=int, help="goal rows per device execution")
+    p.add_argument("--max-delay-s", type=float, help="batching delay, seconds")
+    p.add_argument("--max-queue-rows", type=int, help="queue bound in goal rows (then 429)")
+    p.add_argument("--default-timeout-s", type=float, help="deadline of requests without one")
+    p.add_argument("--drain-grace-s", type=float, help="SIGTERM: time to finish queued work")
+    p.add_argument("--cors-origin", action="append", metavar="ORIGIN",
+                   help="allow this origin (repeatable; default: CORS off)")
+    p.set_defaults(run=_cmd_serve)
 
     p = sub.add_parser("solve", help="solve goals from a CSV file exactly (damped Newton, float64)",
                        description="Solve each goal of GOALS.csv exactly. Input header: "

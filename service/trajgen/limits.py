@@ -47,3 +47,20 @@ MAX_NUM_SAMPLES = 1000
 MAX_REFINE_STEPS = 10
 # Row counts the planner compiles for (ahead of time at start-up); larger requests are split.
 BUCKET_SIZES: tuple[int, ...] = (1, 8, 64, 512, 4096)
+
+# Service limits (both transports validate against these; GET /v1/model reports them).
+MAX_GOALS_PER_REQUEST = 4096
+# |x|, |y| of a goal (m); beyond this a spiral of that length is no local plan.
+MAX_GOAL_XY_M = 1000.0
+# |theta| of a goal (rad): a heading is given in [-pi, pi].
+MAX_GOAL_THETA_RAD = math.pi
+# |kappa0|, |kappa_f| of a goal (1/m): a turning radius of 10 cm; no car-like robot steers tighter.
+MAX_GOAL_KAPPA = 10.0
+# Per-request deadline bound (ms) a client may ask for.
+MAX_TIMEOUT_MS = 60_000.0
+# REST request bodies; the gRPC server receives messages up to the same size.
+MAX_BODY_BYTES = 16 * 1024 * 1024
+# gRPC responses: 4096 goals x 1000 states with Jacobians (4 x 5 floats each) is about 400 MB;
+# clients must raise their receive limit (grpc default 4 MiB) to take large responses.
+GRPC_MAX_SEND_MESSAGE_BYTES = 512 * 1024 * 1024
+GRPC_MAX_RECEIVE_MESSAGE_BYTES = MAX_BODY_BYTES

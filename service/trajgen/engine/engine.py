@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 from typing import Any, NamedTuple
 
@@ -11,7 +12,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from trajgen.core.solver import as_goal_array
 from trajgen.engine.batcher import Batcher, BatcherConfig, BatchOutput, Priority
 from trajgen.engine.planner import Plan, Planner, Variant
-from trajgen.errors import NotReady, TrajgenError
+from trajgen.errors import DeadlineExceeded, NotReady, TrajgenError
 
 # Histogram buckets from 50 microseconds to 5 seconds: planning work is sub-millisecond per row.
 LATENCY_BUCKETS_S = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25,
@@ -111,6 +112,30 @@ class Engine:
         self.metrics.compute_seconds.observe(result.compute_s)
         plan = Plan(**{k: result.arrays.get(k) for k in Plan._fields})
         return plan, Timing(result.queue_s * 1e3, result.compute_s * 1e3, result.batch_rows)
+
+    async def vjp(self, goals: object, state_cotangents: object, *, refine_steps: int = 0,
+                  timeout_s: float | None = None) -> np.ndarray:
+        """`Planner.vjp` off the event loop: `(n, 5)` goal gradients. Raises TrajgenError types.
+
+        The VJP is rare and not batched; it runs on a worker thread (JAX is thread-safe), not on
+        the batcher's device thread, and gives up waiting after timeout_s (default the batcher's).
+        """
+        if not self.ready:
+            self.metrics.requests.labels("not_ready").inc()
+            raise NotReady("the engine is not ready (warming up or draining)")
+        timeout = self.config.default_timeout_s if timeout_s is None else timeout_s
+        try:
+            work = asyncio.to_thread(self.planner.vjp, goals, state_cotangents,
+                                     refine_steps=refine_steps)
+            try:
+                grads = await asyncio.wait_for(work, timeout)
+            except TimeoutError:
+                raise DeadlineExceeded(f"the VJP did not finish within {timeout:.3g} s") from None
+        except TrajgenError as exc:
+            self.metrics.requests.labels(type(exc).__name__).inc()
+            raise
+        self.metrics.requests.labels("ok").inc()
+        return grads
 
     def health(self) -> dict[str, Any]:
         """Liveness: the device thread is alive and not stuck."""

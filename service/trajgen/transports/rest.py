@@ -1,0 +1,183 @@
+"""REST transport: `create_app(settings, engine)`; routes decode, call the engine, encode.
+
+Errors are RFC 9457 problem documents through the one ERROR_TABLE. An ASGI guard in front of the
+app answers 401 (bearer token, when auth is on) and 413 (body size) before a body is parsed.
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import Any
+
+import orjson
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.exceptions import HTTPException
+from starlette.middleware.cors import CORSMiddleware
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from trajgen.config import Settings
+from trajgen.engine.engine import Engine
+from trajgen.errors import TrajgenError
+from trajgen.transports import schema
+from trajgen.transports.errors import PROBLEM_CONTENT_TYPE, lookup, problem, problem_for
+from trajgen.transports.proto_codec import PROTOBUF_CONTENT_TYPE, encode_plan
+
+# Probes and scrapes never need the token (a kubelet or Prometheus has none).
+AUTH_EXEMPT_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})
+_ORJSON = orjson.OPT_SERIALIZE_NUMPY
+
+
+class OrjsonResponse(Response):
+    media_type = "application/json"
+
+    def render(self, content: Any) -> bytes:
+        return orjson.dumps(content, option=_ORJSON)
+
+
+def _problem_response(body: dict[str, Any], headers: dict[str, str] | None = None) -> Response:
+    return Response(orjson.dumps(body), status_code=body["status"], headers=headers,
+                    media_type=PROBLEM_CONTENT_TYPE)
+
+
+def _error_response(exc: BaseException) -> Response:
+    body = problem_for(exc)
+    headers = None
+    retry = getattr(exc, "retry_after_s", None)
+    if lookup(exc).http_status == 429 and retry is not None:
+        headers = {"Retry-After": str(max(1, round(retry + 0.5)))}  # whole seconds (RFC 9110)
+    return _problem_response(body, headers)
+
+
+class _Guard:
+    """Bearer token (constant-time compare) and body-size limit, ahead of routing and parsing."""
+
+    def __init__(self, app: ASGIApp, *, token: str | None, max_body_bytes: int) -> None:
+        self.app = app
+        self.token = token.encode() if token else None
+        self.max_body_bytes = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope["headers"])
+        if self.token is not None and scope["path"] not in AUTH_EXEMPT_PATHS \
+                and scope["method"] != "OPTIONS":
+            given = headers.get(b"authorization", b"")
+            scheme, _, value = given.partition(b" ")
+            if scheme.lower() != b"bearer" or not hmac.compare_digest(value.strip(), self.token):
+                body = problem(401, "missing or wrong bearer token", title="Unauthenticated")
+                response = _problem_response(body, {"WWW-Authenticate": 'Bearer realm="trajgen"'})
+                return await response(scope, receive, send)
+        length = headers.get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.max_body_bytes:
+            return await self._too_large(scope, receive, send)
+        seen = 0
+        limit = self.max_body_bytes
+
+        async def counted() -> dict[str, Any]:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > limit:  # chunked bodies without Content-Length
+                    raise HTTPException(413, f"request body larger than {limit} bytes")
+            return message
+
+        await self.app(scope, counted, send)
+
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
+        body = problem(413, f"request body larger than {self.max_body_bytes} bytes",
+                       title="Payload too large")
+        await _problem_response(body)(scope, receive, send)
+
+
+def create_app(settings: Settings, engine: Engine) -> FastAPI:
+    """The REST app over a shared engine (the caller starts and stops the engine)."""
+    app = FastAPI(title="trajgen", version=schema.model_ref(engine.planner)["version"],
+                  description="Cubic-spiral trajectory generation (IRBFN) for car-like robots.")
+    model = schema.model_ref(engine.planner)
+    errors = {code: {"model": schema.Problem, "description": text} for code, text in (
+        (400, "invalid request; `field` names it"), (401, "auth on and no or a wrong token"),
+        (413, "body too large"), (429, "overloaded; see Retry-After"),
+        (503, "not ready or draining"), (504, "deadline passed while queued"))}
+
+    @app.exception_handler(TrajgenError)
+    async def _trajgen_error(request: Request, exc: TrajgenError) -> Response:
+        return _error_response(exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> Response:
+        return _error_response(schema.invalid_from(exc.errors()))
+
+    @app.exception_handler(HTTPException)
+    async def _http_error(request: Request, exc: HTTPException) -> Response:
+        return _problem_response(problem(exc.status_code, str(exc.detail)), exc.headers)
+
+    @app.exception_handler(Exception)
+    async def _bug(request: Request, exc: Exception) -> Response:
+        return _error_response(exc)
+
+    @app.post("/v1/trajectories:generate", response_class=OrjsonResponse,
+              responses={200: {"model": schema.GenerateResponse, "content": {
+                  PROTOBUF_CONTENT_TYPE: {"schema": {"type": "string", "format": "binary"}}}},
+                  **errors})
+    async def generate(body: schema.GenerateRequest, request: Request) -> Response:
+        """Trajectories for up to 4096 goals, one per goal in order.
+
+        With `Accept: application/x-protobuf` the body is the gRPC `trajgen.v1.GenerateResponse`
+        message (packed float32 states: about a quarter of the JSON size).
+        """
+        plan, timing = await engine.generate(body.goal_array(), body.variant(),
+                                             timeout_s=body.timeout_s,
+                                             priority=body.priority_level())
+        if PROTOBUF_CONTENT_TYPE in request.headers.get("accept", ""):
+            message = encode_plan(plan, timing, model, 0)
+            return Response(message.SerializeToString(), media_type=PROTOBUF_CONTENT_TYPE)
+        return OrjsonResponse(schema.plan_to_dict(plan, timing, model))
+
+    @app.post("/v1/trajectories:vjp", response_class=OrjsonResponse,
+              responses={200: {"model": schema.VjpResponse}, **errors})
+    async def vjp(body: schema.VjpRequest) -> OrjsonResponse:
+        """Gradient of a loss of the states with respect to the goals (reverse mode)."""
+        grads = await engine.vjp(body.goal_array(), body.cotangent_array(),
+                                 refine_steps=body.refine_steps, timeout_s=body.timeout_s)
+        return OrjsonResponse({"model": model, "goal_gradients": grads})
+
+    @app.get("/v1/model", response_class=OrjsonResponse)
+    async def get_model() -> OrjsonResponse:
+        """Model version, trained domain, architecture, accuracy, batch settings and limits."""
+        return OrjsonResponse(schema.model_info(engine.planner, engine.config, settings))
+
+    @app.get("/healthz", response_class=OrjsonResponse)
+    async def healthz() -> OrjsonResponse:
+        """Liveness: the process answers and the device thread is not stuck."""
+        health = engine.health()
+        stuck = engine.ready and not health["alive"]
+        return OrjsonResponse(health, status_code=503 if stuck else 200)
+
+    @app.get("/readyz", response_class=OrjsonResponse)
+    async def readyz() -> OrjsonResponse:
+        """Readiness: model loaded and every bucket warmed up; 503 while warming or draining."""
+        return OrjsonResponse({"ready": engine.ready}, status_code=200 if engine.ready else 503)
+
+    @app.get("/metrics")
+    async def metrics() -> Response:
+        """Prometheus metrics of the engine."""
+        return Response(generate_latest(engine.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    async def index() -> HTMLResponse:
+        return HTMLResponse("<!doctype html><title>trajgen</title><h1>trajgen</h1>"
+                            "<p>The dashboard comes with issue 6. Meanwhile see "
+                            "<a href='docs'>/docs</a>.</p>")
+
+    token = settings.api_token.get_secret_value() if settings.api_token else None
+    app.add_middleware(_Guard, token=token, max_body_bytes=settings.http.max_body_bytes)
+    if settings.http.cors_origins:  # outermost, so 401/413 answers carry the CORS headers too
+        app.add_middleware(CORSMiddleware, allow_origins=settings.http.cors_origins,
+                           allow_methods=["GET", "POST"],
+                           allow_headers=["Authorization", "Content-Type", "Accept"])
+    return app

@@ -1,0 +1,101 @@
+"""Both transports over one engine on one event loop: what `trajgen serve` runs (and tests too).
+
+Start-up: bind REST and gRPC (readiness 503, health NOT_SERVING), compile every bucket on a worker
+thread (the loop keeps answering probes), start the engine, then turn ready on. Shutdown (the
+`stop` event; SIGTERM/SIGINT in `trajgen serve`): readiness 503 and health NOT_SERVING at once,
+queued work finishes within drain_grace_s, then both servers close.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
+
+import uvicorn
+
+from trajgen.config import Settings
+from trajgen.engine.engine import Engine
+from trajgen.engine.planner import Planner, Variant
+
+# Variants compiled before readiness: the default plain variant (others compile on first use).
+WARMUP_VARIANTS = (Variant(),)
+
+
+class Ports(NamedTuple):
+    """The ports actually bound (settings may ask for 0: any free port)."""
+
+    http: int
+    grpc: int | None
+
+
+class _Server(uvicorn.Server):
+    """uvicorn without its own signal handling: the service owns SIGTERM/SIGINT and the drain."""
+
+    def capture_signals(self):  # type: ignore[override]
+        return contextlib.nullcontext()
+
+
+async def run_service(settings: Settings, planner: Planner, *, stop: asyncio.Event,
+                      on_ports: Callable[[Ports, Engine], None] | None = None,
+                      on_ready: Callable[[], None] | None = None,
+                      warmup_variants: tuple[Variant, ...] = WARMUP_VARIANTS,
+                      grpc: bool = True) -> None:
+    """Serve until `stop` is set, then drain and return.
+
+    Args:
+      settings: the service settings.
+      planner: the loaded model.
+      stop: set it to drain and exit.
+      on_ports: called once both servers listen (before warm-up), with the bound ports.
+      on_ready: called once warm-up is done and readiness is on.
+      warmup_variants: compiled before readiness turns on.
+      grpc: also serve gRPC.
+    """
+    from trajgen.transports.rest import create_app
+
+    config = settings.batcher.to_config()
+    if config.max_batch_rows > planner.buckets[-1]:  # a batch must fit the largest compiled bucket
+        config = dataclasses.replace(config, max_batch_rows=planner.buckets[-1])
+    engine = Engine(planner, config, warmup_variants=warmup_variants)
+    http = _Server(uvicorn.Config(create_app(settings, engine), host=settings.host,
+                                  port=settings.http.port, log_level="warning", lifespan="off",
+                                  access_log=False))
+    http_task = asyncio.create_task(http.serve())
+    grpc_server = health = None
+    grpc_port = None
+    if grpc:
+        from trajgen.transports.grpc_server import create_server
+
+        grpc_server, grpc_port = create_server(settings, engine)
+        health = grpc_server.trajgen_health  # type: ignore[attr-defined]
+        await health.serving(False)
+        await grpc_server.start()
+    try:
+        while not http.started:
+            if http_task.done():
+                await http_task  # re-raise the bind error
+                raise RuntimeError("the HTTP server exited before it started")
+            await asyncio.sleep(0.01)
+        http_port = http.servers[0].sockets[0].getsockname()[1]
+        if on_ports is not None:
+            on_ports(Ports(http_port, grpc_port), engine)
+        # Compile off the loop so probes answer 503 meanwhile; engine.start then finds it compiled.
+        await asyncio.to_thread(planner.warmup, list(warmup_variants))
+        await engine.start()
+        if health is not None:
+            await health.serving(True)
+        if on_ready is not None:
+            on_ready()
+        await stop.wait()
+    finally:
+        if health is not None:
+            await health.serving(False)
+        await engine.stop(grace_s=settings.drain_grace_s)
+        http.should_exit = True
+        with contextlib.suppress(Exception):
+            await http_task
+        if grpc_server is not None:
+            await grpc_server.stop(settings.drain_grace_s)

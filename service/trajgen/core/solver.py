@@ -316,12 +316,19 @@ def newton_solve(
         done = (state.status == _RUNNING) & (jnp.max(jnp.abs(state.residual)) <= stop)
         return state._replace(status=jnp.where(done, Status.CONVERGED, state.status).astype(jnp.int32))
 
-    r0, j0 = residual_and_jacobian(goal, z0, panels=panels)
+    state = _start_state(goal, z0, step_scale0, panels=panels)
+    r0, j0 = state.residual, state.jacobian
     start_ok = jnp.all(jnp.isfinite(r0)) & jnp.all(jnp.isfinite(j0)) & _length_ok(goal, z0[2])
     status0 = jnp.where(start_ok, _RUNNING, Status.NOT_FINITE)
     status0 = jnp.where(start_ok & (jnp.max(jnp.abs(r0)) <= stop), Status.CONVERGED, status0)
-    state = _NewtonState(z0, r0, j0, step_scale0, status0.astype(jnp.int32), jnp.zeros((), jnp.int32))
-    return jax.lax.while_loop(running, body, state)
+    return jax.lax.while_loop(running, body, state._replace(status=status0.astype(jnp.int32)))
+
+
+def _start_state(goal: Array, z0: Array, step_scale0: Array, *, panels: int) -> _NewtonState:
+    """The iteration's state at z0 (status _RUNNING, no iterations yet)."""
+    residual, jac = residual_and_jacobian(goal, z0, panels=panels)
+    return _NewtonState(z0, residual, jac, step_scale0, jnp.asarray(_RUNNING, jnp.int32),
+                        jnp.zeros((), jnp.int32))
 
 
 def newton_refine(goal: Array, z0: Array, steps: int) -> Array:
@@ -332,9 +339,7 @@ def newton_refine(goal: Array, z0: Array, steps: int) -> Array:
     Returns:
       `(3,)` z after the steps (an iteration that cannot improve leaves z as it is).
     """
-    residual, jac = residual_and_jacobian(goal, z0)
-    state = _NewtonState(z0, residual, jac, jnp.ones((), z0.dtype), jnp.asarray(_RUNNING, jnp.int32),
-                         jnp.zeros((), jnp.int32))
+    state = _start_state(goal, z0, jnp.ones((), z0.dtype), panels=spiral.ENDPOINT_PANELS)
     for _ in range(steps):
         state = newton_step(goal, state, panels=spiral.ENDPOINT_PANELS)
     return state.z

@@ -65,7 +65,6 @@ class Engine:
         self.ready = False
         self._rows_done = 0
         self._rows_padded = 0
-        self._batches_seen = 0
 
     def _run_batch(self, goals: np.ndarray, variant: Variant) -> BatchOutput:
         """Runs on the batcher's device thread only."""

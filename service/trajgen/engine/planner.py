@@ -170,6 +170,15 @@ def build_vjp_fn(config: irbfn.IRBFNConfig, variant: Variant):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
+def _pad_rows(a: np.ndarray, size: int, *, edge: bool) -> np.ndarray:
+    """`a: (rows, ...)` padded to `(size, ...)` with copies of its last row (edge) or zeros."""
+    pad = size - a.shape[0]
+    if pad == 0:
+        return a
+    filler = np.repeat(a[-1:], pad, 0) if edge else np.zeros((pad, *a.shape[1:]), a.dtype)
+    return np.concatenate([a, filler])
+
+
 def bucket_for(rows: int, buckets: tuple[int, ...] = BUCKET_SIZES) -> int:
     """The smallest bucket holding `rows` (rows must not exceed the largest bucket)."""
     for size in buckets:
@@ -199,11 +208,12 @@ class Planner:
         config, weights, metadata = load_model(directory)
         return cls(config, weights, metadata, path=directory, **kwargs)
 
-    def _fn(self, variant: Variant):
+    def _compiled(self, key: object, build) -> Any:
+        """The jitted function cached under `key`, built by `build()` on first use (thread-safe)."""
         with self._lock:
-            if variant not in self._fns:
-                self._fns[variant] = build_plan_fn(self.config, variant)
-            return self._fns[variant]
+            if key not in self._fns:
+                self._fns[key] = build()
+            return self._fns[key]
 
     def run_bucket(self, goals: np.ndarray, variant: Variant) -> tuple[dict[str, np.ndarray], int]:
         """Plan up to the largest bucket of float32 goal rows, padded to their bucket.
@@ -215,8 +225,8 @@ class Planner:
         """
         rows = goals.shape[0]
         size = bucket_for(rows, self.buckets)
-        padded = np.concatenate([goals, np.repeat(goals[-1:], size - rows, 0)]) if size > rows else goals
-        fn = self._fn(variant)
+        padded = _pad_rows(goals, size, edge=True)
+        fn = self._compiled(variant, lambda: build_plan_fn(self.config, variant))
         before = fn._cache_size()
         out = fn(self.weights, jnp.asarray(padded, jnp.float32))
         if fn._cache_size() != before:
@@ -270,18 +280,12 @@ class Planner:
             raise InvalidRequest("state_cotangents must be finite", field="state_cotangents")
         variant = Variant(cot.shape[1], False, int(refine_steps))
         variant.check()
-        with self._lock:
-            key = ("vjp", variant)
-            if key not in self._fns:
-                self._fns[key] = build_vjp_fn(self.config, variant)
-            fn = self._fns[key]
+        fn = self._compiled(("vjp", variant), lambda: build_vjp_fn(self.config, variant))
         step = self.buckets[-1]
         out = []
         for i in range(0, len(rows), step):
             g, c = rows[i:i + step], cot[i:i + step]
             size = bucket_for(len(g), self.buckets)
-            pad = size - len(g)
-            g = np.concatenate([g, np.repeat(g[-1:], pad, 0)])
-            c = np.concatenate([c, np.zeros((pad, *c.shape[1:]), np.float32)])
-            out.append(np.asarray(fn(self.weights, g, c))[: size - pad])
+            grads = fn(self.weights, _pad_rows(g, size, edge=True), _pad_rows(c, size, edge=False))
+            out.append(np.asarray(grads)[: len(g)])
         return np.concatenate(out)

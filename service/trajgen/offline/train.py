@@ -407,7 +407,6 @@ def train(lut_path: Path, output: Path | None, config: TrainConfig = TrainConfig
     workdir.mkdir(parents=True, exist_ok=True)
     digest = _config_digest(config, data.lut_meta["sha256"])
     state = load_checkpoint(workdir, digest)
-    template = irbfn.init_params(model, jax.random.key(config.seed))
     key = jax.random.key(config.seed)
     optimizer = optax.adam(config.learning_rate)
     if state is None:
@@ -423,6 +422,7 @@ def train(lut_path: Path, output: Path | None, config: TrainConfig = TrainConfig
         save_checkpoint(workdir, {"digest": digest, "epoch": epoch, "params": params,
                                   "opt_state": opt_state, "log": {str(i): r for i, r in enumerate(log)}})
     else:
+        template = irbfn.init_params(model, key)  # the structure the checkpoint restores into
         params = jax.tree.map(jnp.asarray, serialization.from_state_dict(template, state["params"]))
         opt_state = jax.tree.map(jnp.asarray, serialization.from_state_dict(
             optimizer.init(template), state["opt_state"]))

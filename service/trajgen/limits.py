@@ -47,6 +47,9 @@ MAX_NUM_SAMPLES = 1000
 MAX_REFINE_STEPS = 10
 # Row counts the planner compiles for (ahead of time at start-up); larger requests are split.
 BUCKET_SIZES: tuple[int, ...] = (1, 8, 64, 512, 4096)
+# Compiled planner variants kept at once (each holds one executable per bucket); the least
+# recently used one beyond this is dropped and compiles again on its next use.
+MAX_COMPILED_VARIANTS = 32
 
 # Service limits (both transports validate against these; GET /v1/model reports them).
 MAX_GOALS_PER_REQUEST = 4096

@@ -12,7 +12,7 @@ from trajgen import solve
 from trajgen.engine.batcher import BatcherConfig
 from trajgen.engine.engine import Engine
 from trajgen.engine.planner import Planner, Variant
-from trajgen.errors import NotReady
+from trajgen.errors import DeadlineExceeded, NotReady
 
 VARIANT = Variant(num_samples=16)
 
@@ -86,3 +86,53 @@ def test_not_ready_before_start(planner):
     engine = Engine(planner)
     with pytest.raises(NotReady):
         asyncio.run(engine.generate(_goals(1, 2), VARIANT))
+
+
+@pytest.mark.timeout(180)
+def test_a_new_variant_compiles_off_the_device_thread(planner):
+    """A cold variant waits for its own compile; warm requests meanwhile are served at once."""
+    cold = Variant(num_samples=23)
+    goals = _goals(4, 3)
+
+    async def scenario():
+        engine = Engine(planner, BatcherConfig(max_delay_s=0.0), warmup_variants=(VARIANT,))
+        await engine.start()
+        finished: list[str] = []
+
+        async def tracked(name, variant, **kwargs):
+            result = await engine.generate(goals, variant, **kwargs)
+            finished.append(name)
+            return result
+
+        try:
+            assert not planner.is_warm(cold)
+            with pytest.raises(DeadlineExceeded, match="compiled"):
+                await engine.generate(goals, cold, timeout_s=0.01)  # compile goes on regardless
+            cold_task = asyncio.create_task(tracked("cold", cold, timeout_s=120))
+            warm = [await tracked(f"warm{i}", VARIANT, timeout_s=120) for i in range(5)]
+            plan, _ = await cold_task
+            compiles = planner.compiles
+            again, _ = await engine.generate(goals, cold)  # warm now: nothing compiles
+            assert planner.compiles == compiles and planner.is_warm(cold)
+        finally:
+            await engine.stop()
+        return finished, warm, plan, again
+
+    finished, warm, plan, again = asyncio.run(scenario())
+    assert finished.index("cold") == len(finished) - 1, finished  # warm requests did not wait
+    np.testing.assert_array_equal(plan.params, again.params)
+    np.testing.assert_allclose(plan.params, planner.generate(goals, num_samples=23).params,
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_variants_are_bounded_least_recently_used_first(planner, monkeypatch):
+    from trajgen.engine import planner as planner_module
+
+    small = Planner(planner.config, planner.weights, planner.metadata, buckets=(1,))
+    monkeypatch.setattr(planner_module, "MAX_COMPILED_VARIANTS", 2)
+    a, b, c = (Variant(num_samples=n) for n in (3, 4, 5))
+    small.warmup([a, b])
+    small.warmup([a])  # a is now the most recently used
+    small.warmup([c])  # evicts b
+    assert small.is_warm(a) and small.is_warm(c) and not small.is_warm(b)
+    assert len(small._fns) == 2

@@ -215,7 +215,7 @@ def test_health_and_reflection(service):
 
 
 def test_deadline_exceeded(service):
-    # an uncompiled variant keeps the device busy past the 50 ms gRPC deadline (see test_rest.py)
+    # an uncompiled variant compiles for longer than the 50 ms gRPC deadline (see test_rest.py)
     async def fn(stub, metadata, channel):
         return await stub.Generate(pb.GenerateRequest(goals=_goals(GOALS[:1]), num_samples=6),
                                    timeout=0.05)

@@ -235,8 +235,8 @@ def test_cors_is_off_by_default_and_follows_the_allowlist(service, strict):
 
 
 def test_request_past_its_deadline_is_504(service):
-    # A variant not compiled yet keeps the device busy for about a second while the measured
-    # per-row time still admits the request: it expires while running and gets 504.
+    # A variant not compiled yet takes about a second to compile (on the engine's compile
+    # thread): the request's 50 ms pass while it waits for that, and it gets 504.
     response = httpx.post(service.url + "/v1/trajectories:generate",
                           json=_body(GOALS[:1], num_samples=5, timeout_ms=50), timeout=30)
     _assert_problem(response, 504)

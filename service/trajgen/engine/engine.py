@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -48,6 +49,10 @@ class EngineMetrics:
         self.queue_rows = Gauge("trajgen_queue_rows", "Goal rows waiting in the queue", registry=r)
         self.compile_seconds = Gauge("trajgen_compile_seconds",
                                      "Time to compile every bucket at start-up", registry=r)
+        self.variant_compiles = Histogram(
+            "trajgen_variant_compile_seconds",
+            "Time to compile every bucket of a variant first used after start-up",
+            buckets=(0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0), registry=r)
         self.ready = Gauge("trajgen_ready", "1 once the model is loaded and warmed up", registry=r)
 
 
@@ -62,6 +67,9 @@ class Engine:
         self.warmup_variants = warmup_variants
         self.metrics = metrics or EngineMetrics()
         self.batcher = Batcher(self._run_batch, config)
+        # New variants compile here, one at a time, never on the batcher's device thread.
+        self._compiler = ThreadPoolExecutor(max_workers=1, thread_name_prefix="trajgen-compile")
+        self._compiling: dict[Variant, asyncio.Future[None]] = {}
         self.ready = False
         self._rows_done = 0
         self._rows_padded = 0
@@ -89,6 +97,39 @@ class Engine:
         self.ready = False
         self.metrics.ready.set(0)
         await self.batcher.stop(grace_s=grace_s)
+        self._compiler.shutdown(wait=False, cancel_futures=True)
+
+    def _compile(self, variant: Variant) -> None:
+        """Worker thread: compile every bucket of variant and time it."""
+        t0 = time.perf_counter()
+        self.planner.warmup([variant])
+        self.metrics.variant_compiles.observe(time.perf_counter() - t0)
+
+    async def _compiled(self, variant: Variant, timeout_s: float | None) -> float | None:
+        """Wait (up to timeout_s) until variant is compiled; returns the time left of timeout_s.
+
+        Requests of a cold variant share one compilation on the compile thread, so the device
+        thread never stalls on a compile and requests of warm variants are not held up. The
+        compilation goes on when a waiter's deadline passes: the variant is warm for the next.
+        """
+        if self.planner.is_warm(variant):
+            return timeout_s
+        t0 = time.monotonic()
+        future = self._compiling.get(variant)
+        if future is None:
+            future = asyncio.get_running_loop().run_in_executor(self._compiler, self._compile,
+                                                                variant)
+            self._compiling[variant] = future
+            future.add_done_callback(lambda _: self._compiling.pop(variant, None))
+        timeout = self.config.default_timeout_s if timeout_s is None else timeout_s
+        try:
+            await asyncio.wait_for(asyncio.shield(future), timeout)
+        except TimeoutError:
+            raise DeadlineExceeded(
+                f"the deadline ({timeout:.3g} s) passed while this variant (num_samples, "
+                "jacobians, refine_steps, vehicle) was compiled for its first use; it is being "
+                "compiled and later requests will not wait for it") from None
+        return max(timeout - (time.monotonic() - t0), 1e-3)
 
     async def generate(self, goals: object, variant: Variant, *, timeout_s: float | None = None,
                        priority: Priority = Priority.REALTIME) -> tuple[Plan, Timing]:
@@ -99,6 +140,7 @@ class Engine:
         try:
             variant.check()
             rows = as_goal_array(goals, dtype=np.float32)
+            timeout_s = await self._compiled(variant, timeout_s)
             result = await self.batcher.submit(rows, variant, timeout_s=timeout_s, priority=priority)
         except TrajgenError as exc:
             self.metrics.requests.labels(type(exc).__name__).inc()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -23,6 +24,7 @@ from trajgen.errors import InvalidRequest
 from trajgen.limits import (
     BUCKET_SIZES,
     DEFAULT_VEHICLE,
+    MAX_COMPILED_VARIANTS,
     MAX_NUM_SAMPLES,
     MAX_REFINE_STEPS,
     SERVING_TOLERANCE,
@@ -197,7 +199,9 @@ class Planner:
         self.metadata = metadata
         self.buckets = tuple(sorted(buckets))
         self.path = path
-        self._fns: dict[object, Any] = {}  # Variant or ("vjp", Variant) -> jitted function
+        # Variant or ("vjp", Variant) -> jitted function, least recently used first
+        self._fns: OrderedDict[object, Any] = OrderedDict()
+        self._warm: set[Variant] = set()  # variants with every bucket compiled
         self._lock = threading.Lock()
         self.compiles = 0  # how many (bucket, variant) shapes were compiled; tests check it
 
@@ -209,11 +213,24 @@ class Planner:
         return cls(config, weights, metadata, path=directory, **kwargs)
 
     def _compiled(self, key: object, build) -> Any:
-        """The jitted function cached under `key`, built by `build()` on first use (thread-safe)."""
+        """The jitted function cached under `key`, built by `build()` on first use (thread-safe).
+
+        At most MAX_COMPILED_VARIANTS functions are kept; the least recently used goes first.
+        """
         with self._lock:
-            if key not in self._fns:
+            if key in self._fns:
+                self._fns.move_to_end(key)
+            else:
                 self._fns[key] = build()
+                while len(self._fns) > MAX_COMPILED_VARIANTS:
+                    evicted, _ = self._fns.popitem(last=False)
+                    self._warm.discard(evicted)
             return self._fns[key]
+
+    def is_warm(self, variant: Variant) -> bool:
+        """Every bucket of `variant` is compiled: running it costs no compilation."""
+        with self._lock:
+            return variant in self._warm and variant in self._fns
 
     def run_bucket(self, goals: np.ndarray, variant: Variant) -> tuple[dict[str, np.ndarray], int]:
         """Plan up to the largest bucket of float32 goal rows, padded to their bucket.
@@ -234,11 +251,19 @@ class Planner:
         return {k: np.asarray(v)[:rows] for k, v in out.items()}, size
 
     def warmup(self, variants: list[Variant] | None = None) -> None:
-        """Compile every bucket for each variant (default: the plain default variant)."""
+        """Compile every bucket for each variant (default: the plain default variant).
+
+        Thread-safe, and may run beside `run_bucket` on another thread (the engine compiles a
+        new variant on a worker thread while the device thread serves the warm ones).
+        """
         for variant in variants or [Variant()]:
+            variant.check()
             for size in self.buckets:
                 self.run_bucket(np.tile(np.array([[5.0, 0.0, 0.0, 0.0, 0.0]], np.float32), (size, 1)),
                                 variant)
+            with self._lock:
+                if variant in self._fns:
+                    self._warm.add(variant)
 
     def generate(self, goals: object, num_samples: int = 100, jacobians: bool = False,
                  refine_steps: int = 0, vehicle: VehicleProfile | None = None) -> Plan:

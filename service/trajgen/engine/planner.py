@@ -93,9 +93,9 @@ class Plan(NamedTuple):
     jacobian_states: np.ndarray | None = None
 
 
-def _trajectory(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Variant,
-                goal: Array) -> tuple[Array, Array]:
-    """One goal `(5,)` -> params `(5,)` and states `(S, 5)` (S = max(num_samples, 2))."""
+def _goal_params(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Variant,
+                 goal: Array) -> Array:
+    """One goal `(5,)` -> params `(5,)`: the network, then the variant's Newton refinement."""
     params = predict_params(config, weights, goal[None])[0]
     if variant.refine_steps:
         # Beyond the region grid the network's output is no start: use the solver's own guess.
@@ -105,8 +105,29 @@ def _trajectory(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Varia
                           solver.params_from(goal, solver.initial_guess(goal)))
         params = solver.params_from(goal, solver.newton_refine(goal, start[jnp.array([1, 2, 4])],
                                                                variant.refine_steps))
-    states = spiral.sample_states(params, max(variant.num_samples, 2))
-    return params, states
+    return params
+
+
+def _trajectory(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Variant,
+                goal: Array) -> tuple[Array, Array]:
+    """One goal `(5,)` -> params `(5,)` and states `(S, 5)` (S = max(num_samples, 2))."""
+    params = _goal_params(config, weights, variant, goal)
+    return params, spiral.sample_states(params, max(variant.num_samples, 2))
+
+
+def value_and_jacobian(fn):
+    """`x (D,) -> (fn(x), d fn / d x)` by forward mode, the primal computed once.
+
+    One `jvp` per input direction, vmapped over the directions: the primal does not depend on
+    the direction, so it is evaluated once (unlike `jax.jacfwd` followed by a separate call).
+    The Jacobian's input axis is last: `fn(x)` of shape `(...)` gives `(..., D)`.
+    """
+
+    def both(x: Array):
+        basis = jnp.eye(x.shape[-1], dtype=x.dtype)
+        return jax.vmap(lambda t: jax.jvp(fn, (x,), (t,)), out_axes=(None, -1))(basis)
+
+    return both
 
 
 def network_covers(config: irbfn.IRBFNConfig, goals: Array) -> Array:
@@ -131,24 +152,35 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
     """The jitted `(weights, goals (B, 5) float32) -> dict of arrays` for one variant."""
 
     def plan(weights: irbfn.Params, goals: Array) -> dict[str, Array]:
-        one = functools.partial(_trajectory, config, weights, variant)
-        params, states = jax.vmap(one)(goals)
+        params_of = functools.partial(_goal_params, config, weights, variant)
+        num_states = max(variant.num_samples, 2)
+
+        def states_of(params: Array) -> Array:
+            return spiral.sample_states(params, num_states)
+
+        out: dict[str, Array] = {}
+        if variant.jacobians:
+            # Chain rule through the params: d states/d goal = d states/d params . d params/d goal,
+            # each factor by forward mode with its primal, cheaper than differentiating the
+            # composition as one function (its tangents carry the network and the sampling).
+            # (The states' primal below is the same computation as in the jvp: XLA shares it.)
+            params, jacobian_params = jax.vmap(value_and_jacobian(params_of))(goals)
+            _, by_params = jax.vmap(value_and_jacobian(
+                lambda p: states_of(p)[: variant.num_samples, 1:5]))(params)
+            out["jacobian_params"] = jacobian_params
+            out["jacobian_states"] = jnp.einsum("nsij,njk->nsik", by_params, jacobian_params)
+        else:
+            params = jax.vmap(params_of)(goals)
+        states = jax.vmap(states_of)(params)
         endpoint_error = jnp.abs(states[:, -1, 1:4] - goals[:, :3])
-        out = {
+        out.update({
             "params": params,
             "states": states[:, : variant.num_samples],
             "endpoint_error": endpoint_error,
             "in_domain": in_model_domain(config, goals),
             "feasible": jax.vmap(lambda p: spiral.is_feasible(p, variant.vehicle))(params),
             "converged": jnp.max(endpoint_error, axis=1) <= SERVING_TOLERANCE,
-        }
-        if variant.jacobians:
-            def differentiable(goal):
-                p, st = one(goal)
-                return p, st[: variant.num_samples, 1:5]
-
-            jp, js = jax.vmap(jax.jacfwd(differentiable))(goals)
-            out["jacobian_params"], out["jacobian_states"] = jp, js
+        })
         return out
 
     return jax.jit(plan)

@@ -6,7 +6,13 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test bench lut model evaluate proto clean
+.PHONY: install system-deps serve test test-clients bench lut model evaluate proto clean
+
+# Debian packages some tests need: Chromium for the dashboard test (headless, through
+# Playwright), and gRPC C++ for the C++ client example. As root on a Debian machine
+# `make test` installs them once; elsewhere the tests that need them say so and skip.
+SYSTEM_PACKAGES := chromium cmake g++ libgrpc++-dev libprotobuf-dev protobuf-compiler \
+                   protobuf-compiler-grpc
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,6 +22,13 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+system-deps:
+	@if [ -e /usr/bin/chromium ] && [ -e /usr/bin/grpc_cpp_plugin ]; then exit 0; fi; \
+	if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	    $(SYSTEM_PACKAGES) >/dev/null; \
+	else echo "note: not root on Debian: install $(SYSTEM_PACKAGES) for the browser and C++ tests"; fi
+
 serve: $(STAMP)
 	$(VENV)/bin/trajgen serve
 
@@ -23,8 +36,12 @@ serve: $(STAMP)
 proto: $(STAMP)
 	$(PY) -m trajgen.transports.proto.generate
 
-test: $(STAMP)
+test: $(STAMP) system-deps
 	$(PY) -m pytest
+
+# Only the client tests (Python, Node via npm ci, C++ via cmake).
+test-clients: $(STAMP) system-deps
+	$(PY) -m pytest tests/clients
 
 bench: $(STAMP)
 	$(PY) bench/bench_solver.py
@@ -45,4 +62,4 @@ evaluate: $(STAMP)
 	$(VENV)/bin/trajgen evaluate -o artifacts/evaluation
 
 clean:
-	rm -rf $(VENV) .pytest_cache build dist service/*.egg-info
+	rm -rf $(VENV) .pytest_cache build dist service/*.egg-info clients/node/node_modules

@@ -297,7 +297,7 @@ def test_model_metrics_docs(service):
     goal = spec["components"]["schemas"]["Goal"]["properties"]
     assert all(goal[k].get("description") for k in ("x", "y", "theta", "kappa0", "kappa_f"))
     assert httpx.get(service.url + "/docs").status_code == 200
-    assert "issue 6" in httpx.get(service.url + "/").text
+    assert "trajgen dashboard" in httpx.get(service.url + "/").text
     _assert_problem(httpx.get(service.url + "/v1/nothing"), 404)
     _assert_problem(httpx.get(service.url + "/v1/trajectories:generate"), 405)
 

@@ -14,10 +14,11 @@ STAMP  := $(VENV)/.installed
 SYSTEM_PACKAGES := chromium cmake g++ libgrpc++-dev libprotobuf-dev protobuf-compiler \
                    protobuf-compiler-grpc
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml clients/python/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e 'clients/python[dev]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -32,9 +33,11 @@ system-deps:
 serve: $(STAMP)
 	$(VENV)/bin/trajgen serve
 
-# Regenerate the committed gRPC code from protos/ (tests/transports/test_grpc.py checks it).
+# Regenerate both committed copies of the gRPC code from protos/ (the server's and the Python
+# client's; tests/transports/test_grpc.py and tests/clients/test_python_client.py check them).
 proto: $(STAMP)
 	$(PY) -m trajgen.transports.proto.generate
+	$(PY) -m trajgen_client._proto.generate
 
 test: $(STAMP) system-deps
 	$(PY) -m pytest

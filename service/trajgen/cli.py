@@ -142,7 +142,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _serve_overrides(args: argparse.Namespace) -> dict:
     """Settings from the flags that were given (the rest come from TRAJGEN_* or defaults)."""
     out: dict = {}
-    for flag, key in (("host", "host"), ("model", "model"), ("drain_grace_s", "drain_grace_s")):
+    for flag, key in (("host", "host"), ("model", "model"), ("drain_grace_s", "drain_grace_s"),
+                      ("compile_cache_dir", "compile_cache_dir")):
         if getattr(args, flag) is not None:
             out[key] = getattr(args, flag)
     groups = {"http": {"port": args.http_port, "cors_origins": args.cors_origin},
@@ -173,7 +174,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise InvalidRequest(f"bad settings: {exc}") from None
     planner = Planner.load(settings.model)
 
+    engines: list = []
+
     def on_ports(ports: Ports, engine: object) -> None:
+        engines.append(engine)
         print(f"trajgen serve: REST on http://{settings.host}:{ports.http}, gRPC on "
               f"{settings.host}:{ports.grpc}; warming up", file=sys.stderr, flush=True)
 
@@ -188,8 +192,23 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         await run_service(settings, planner, stop=stop, on_ports=on_ports, on_ready=on_ready)
 
     asyncio.run(serve())
-    print("trajgen serve: drained, exiting", file=sys.stderr, flush=True)
+    summary = f" ({_drain_summary(engines[0])})" if engines else ""
+    print(f"trajgen serve: drained, exiting{summary}", file=sys.stderr, flush=True)
     return 0
+
+
+def _drain_summary(engine) -> str:
+    """Requests the engine answered OK, and accepted ones its drain failed, over its lifetime.
+
+    Read from the engine's request counter: outcome "NotReady" is raised only by the batcher for
+    work it had admitted (the engine checks readiness itself first, label "not_ready"), which
+    is exactly what the drain did not finish within drain_grace_s.
+    """
+    counts = {sample.labels["outcome"]: int(sample.value)
+              for metric in engine.metrics.requests.collect() for sample in metric.samples
+              if sample.name.endswith("_total")}
+    return (f"{counts.get('ok', 0)} requests answered OK, {counts.get('NotReady', 0)} accepted "
+            "requests dropped")
 
 
 def _not_yet(issue: int, what: str):
@@ -238,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-queue-rows", type=int, help="queue bound in goal rows (then 429)")
     p.add_argument("--default-timeout-s", type=float, help="deadline of requests without one")
     p.add_argument("--drain-grace-s", type=float, help="SIGTERM: time to finish queued work")
+    p.add_argument("--compile-cache-dir", type=Path,
+                   help="persistent JAX compilation cache: restarts skip compiling (created if "
+                        "missing; must be writable by the service and by nobody else)")
     p.add_argument("--cors-origin", action="append", metavar="ORIGIN",
                    help="allow this origin (repeatable; default: CORS off)")
     p.set_defaults(run=_cmd_serve)

@@ -17,6 +17,8 @@ class HttpSettings(BaseModel):
     port: int = Field(8000, ge=0, le=65535)
     cors_origins: list[str] = Field(default_factory=list, description="allowlist; empty = CORS off")
     max_body_bytes: int = Field(limits.MAX_BODY_BYTES, ge=1)
+    max_in_flight: int = Field(limits.MAX_IN_FLIGHT_REQUESTS, ge=1,
+                               description="requests worked on at once; beyond it 429 at once")
 
 
 class GrpcSettings(BaseModel):
@@ -25,6 +27,9 @@ class GrpcSettings(BaseModel):
     port: int = Field(50051, ge=0, le=65535)
     max_receive_message_bytes: int = Field(limits.GRPC_MAX_RECEIVE_MESSAGE_BYTES, ge=1)
     max_send_message_bytes: int = Field(limits.GRPC_MAX_SEND_MESSAGE_BYTES, ge=1)
+    max_in_flight: int = Field(limits.MAX_IN_FLIGHT_REQUESTS, ge=1,
+                               description="requests worked on at once; beyond it "
+                                           "RESOURCE_EXHAUSTED at once")
 
 
 class BatcherSettings(BaseModel):
@@ -52,6 +57,9 @@ class Settings(BaseSettings):
     model: Path | None = Field(None, description="model directory; None = the bundled model")
     api_token: SecretStr | None = Field(None, description="bearer token; None = auth off")
     drain_grace_s: float = Field(5.0, ge=0, description="SIGTERM: time to finish queued work")
+    compile_cache_dir: Path | None = Field(
+        None, description="persistent JAX compilation cache (must be writable, and trusted: "
+                          "JAX loads executables from it); None = off")
     http: HttpSettings = Field(default_factory=HttpSettings)
     grpc: GrpcSettings = Field(default_factory=GrpcSettings)
     batcher: BatcherSettings = Field(default_factory=BatcherSettings)

@@ -8,7 +8,8 @@
      ├── DeadlineExceeded    the deadline passed while the request waited
      ├── NotReady            not ready yet (loading, compiling) or draining on shutdown
      ├── Unauthenticated     missing or wrong token when auth is on
-     └── ModelFileError      a model file that is missing, truncated, corrupt or mismatched
+     ├── ModelFileError      a model file that is missing, truncated, corrupt or mismatched
+     └── StartupError        the service cannot start: a port in use, an unwritable compile cache
 
 The transports map each class to a status through one table (DESIGN.md section 3).
 """
@@ -58,3 +59,7 @@ class Unauthenticated(TrajgenError):
 
 class ModelFileError(TrajgenError):
     """A model file that is missing, truncated, corrupt or does not match its description."""
+
+
+class StartupError(TrajgenError):
+    """The service cannot start (a port in use, an unwritable compile cache); nothing is served."""

@@ -67,3 +67,47 @@ MAX_BODY_BYTES = 16 * 1024 * 1024
 # clients must raise their receive limit (grpc default 4 MiB) to take large responses.
 GRPC_MAX_SEND_MESSAGE_BYTES = 512 * 1024 * 1024
 GRPC_MAX_RECEIVE_MESSAGE_BYTES = MAX_BODY_BYTES
+# Planning requests one transport works on at once (body received, not yet answered). A request
+# arriving beyond it is rejected at once (429 / RESOURCE_EXHAUSTED) before its body is parsed: the
+# device is rarely the bottleneck, the event loop is, and without this bound overload becomes an
+# unbounded queue in front of the loop in which every request misses its deadline.
+MAX_IN_FLIGHT_REQUESTS = 128
+# The Retry-After hint of that rejection (s): a slot frees within a few requests' time.
+IN_FLIGHT_RETRY_AFTER_S = 0.05
+
+# Speed profiles and dynamic limits (trajgen.core.profile). Kinds a request may name:
+SPEED_PROFILE_KINDS: tuple[str, ...] = ("constant", "trapezoidal", "linear")
+# Per-row inputs that travel with the goal rows (goals (n, 5) -> rows (n, 11)) when a request has
+# a speed profile: runtime numbers of one compiled function, so a new speed never recompiles.
+PROFILE_COLUMNS: tuple[str, ...] = ("v0", "vf", "a_max", "v_max", "max_steering_rate",
+                                    "max_lateral_accel")
+# Controls at each sampled state: time s, speed m/s, acceleration m/s^2, steering angle rad and
+# steering rate rad/s.
+CONTROL_COLUMNS: tuple[str, ...] = ("t", "v", "a", "delta", "delta_rate")
+# Dynamic limits a trajectory may violate, as responses name them (profile.Limit codes 1, 2, 3).
+PROFILE_LIMIT_NAMES: tuple[str, ...] = ("steering_rate", "lateral_accel", "longitudinal_accel")
+# Speeds (m/s) and accelerations (m/s^2) of a speed profile; far beyond any car-like robot.
+MAX_SPEED_MPS = 100.0
+MAX_ACCEL_MPS2 = 100.0
+# Optional vehicle limits checked along a profiled trajectory.
+MAX_STEERING_RATE_RAD_S = 100.0
+MAX_LATERAL_ACCEL_MPS2 = 1000.0
+
+# Goal optimisation (POST /v1/goals:optimize, gRPC OptimizeGoals; trajgen.engine.optimize).
+MAX_OPTIMIZE_GOALS = 512  # candidate goals per request
+DEFAULT_OPTIMIZE_NUM_SAMPLES = 32  # states per trajectory the cost is evaluated on
+MAX_OPTIMIZE_STEPS = 200  # gradient steps per request
+DEFAULT_OPTIMIZE_STEPS = 20
+MAX_OPTIMIZE_STEP_SIZE = 10.0  # Adam learning rate, metres / radians per step
+DEFAULT_OPTIMIZE_STEP_SIZE = 0.05
+MAX_OPTIMIZE_TIME_MS = 30_000.0  # wall-clock budget of the gradient loop
+DEFAULT_OPTIMIZE_TIME_MS = 5_000.0
+# Reference polyline points and circular obstacles; both are padded to these sizes so that
+# requests of any length share a few compiled functions.
+MAX_POLYLINE_POINTS = 512
+POLYLINE_BUCKETS: tuple[int, ...] = (8, 64, 512)
+MAX_OBSTACLES = 256
+OBSTACLE_BUCKETS: tuple[int, ...] = (8, 64, 256)
+MAX_COST_WEIGHT = 1e6
+DEFAULT_OBSTACLE_MARGIN_M = 0.2
+MAX_OBSTACLE_MARGIN_M = 100.0

@@ -111,6 +111,11 @@ def test_a_new_variant_compiles_off_the_device_thread(planner):
             cold_task = asyncio.create_task(tracked("cold", cold, timeout_s=120))
             warm = [await tracked(f"warm{i}", VARIANT, timeout_s=120) for i in range(5)]
             plan, _ = await cold_task
+            assert planner.is_warm(cold, len(goals))
+            for _ in range(600):  # the other buckets compile in the background
+                if planner.is_warm(cold):
+                    break
+                await asyncio.sleep(0.1)
             compiles = planner.compiles
             again, _ = await engine.generate(goals, cold)  # warm now: nothing compiles
             assert planner.compiles == compiles and planner.is_warm(cold)

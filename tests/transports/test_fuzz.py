@@ -19,7 +19,8 @@ pytestmark = pytest.mark.timeout(180)
 
 # Valid values of the fields that select a compiled variant stay within what is warm (a new
 # variant compiles for seconds); everything else, and every invalid value, is drawn freely.
-WARM_CHOICES = {"num_samples": [8], "jacobians": [False], "refine_steps": [0], "vehicle": [None]}
+WARM_CHOICES = {"num_samples": [8], "jacobians": [False], "refine_steps": [0], "vehicle": [None],
+                "speed_profile": [None]}
 JUNK = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner,

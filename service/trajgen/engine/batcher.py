@@ -18,7 +18,9 @@ import numpy as np
 from trajgen.errors import DeadlineExceeded, InvalidRequest, NotReady, Overloaded, TrajgenError
 from trajgen.limits import GOAL_COLUMNS
 
-# Goal rows are (x, y, theta, kappa0, kappa_f): the batcher only ever sees full rows.
+# Goal rows are (x, y, theta, kappa0, kappa_f): the batcher only ever sees full rows. A key's rows
+# may carry more columns after the goal (per-row inputs of its variant, e.g. a speed profile's
+# numbers); all rows queued under one key must then have the same width.
 GOAL_WIDTH = len(GOAL_COLUMNS)
 # Bounds of the retry_after_s hint on Overloaded: at least a millisecond (a zero hint invites a
 # busy retry loop), at most five seconds (beyond that the estimate is a guess and the client should
@@ -225,9 +227,9 @@ def _check_goals(goals: Any) -> np.ndarray:
     """Validate and copy the goals of a submit.
 
     Args:
-      goals: `(n, 5)` float array, n >= 1.
+      goals: `(n, w)` float array, n >= 1, w >= 5 (the goal, then any per-row inputs).
     Returns:
-      `(n, 5)` float32, a fresh C-contiguous copy (the caller may reuse its buffer).
+      `(n, w)` float32, a fresh C-contiguous copy (the caller may reuse its buffer).
     """
     try:
         array = np.asarray(goals)
@@ -236,9 +238,10 @@ def _check_goals(goals: Any) -> np.ndarray:
         raise InvalidRequest(message, field="goals") from exc
     if array.dtype.kind != "f":
         raise InvalidRequest(f"goals must be a float array, got dtype {array.dtype}", field="goals")
-    if array.ndim != 2 or array.shape[1] != GOAL_WIDTH:
+    if array.ndim != 2 or array.shape[1] < GOAL_WIDTH:
         raise InvalidRequest(
-            f"goals must have shape (n, {GOAL_WIDTH}), got {array.shape}", field="goals"
+            f"goals must have shape (n, {GOAL_WIDTH}) (or more columns), got {array.shape}",
+            field="goals",
         )
     if array.shape[0] < 1:
         raise InvalidRequest("goals must have at least 1 row", field="goals")
@@ -349,6 +352,7 @@ class Batcher:
         self._queued_requests = 0
         self._priority_rows = [0 for _ in Priority]
         self._key_rows: dict[Hashable, int] = {}
+        self._key_width: dict[Hashable, int] = {}  # columns of the queued rows of each key
         self._running: list[_Request] = []
         self._running_rows = 0
         self._running_since = 0.0
@@ -468,8 +472,15 @@ class Batcher:
                 )
             if loop is not self._loop:
                 raise RuntimeError("submit must run on the event loop that started the Batcher")
+            width = self._key_width.get(key)
+            if width is not None and width != rows_array.shape[1]:
+                raise InvalidRequest(  # they would share a batch, which needs one width
+                    f"rows of this key have {width} columns, got {rows_array.shape[1]}",
+                    field="goals",
+                )
             now = time.monotonic()
             self._admit(rows, level, timeout, now)
+            self._key_width[key] = rows_array.shape[1]
             request = _Request(
                 goals=rows_array, key=key, priority=level, seq=self._seq, submitted_at=now,
                 timeout_s=timeout, deadline=now + timeout, future=loop.create_future(),
@@ -556,6 +567,7 @@ class Batcher:
             self._key_rows[request.key] = left
         else:
             self._key_rows.pop(request.key, None)
+            self._key_width.pop(request.key, None)
 
     def _retire(self, request: _Request, outcome: _Outcome) -> bool:
         """Mark the request finished and drop its queued rows; False when it already was."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
@@ -12,8 +13,11 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from trajgen.core.solver import as_goal_array
 from trajgen.engine.batcher import Batcher, BatcherConfig, BatchOutput, Priority
-from trajgen.engine.planner import Plan, Planner, Variant
-from trajgen.errors import DeadlineExceeded, NotReady, TrajgenError
+from trajgen.engine.controls import widen
+from trajgen.engine.optimize import CostSpec, OptimizeResult, optimize_goals
+from trajgen.engine.planner import Plan, Planner, Variant, bucket_for
+from trajgen.errors import DeadlineExceeded, InvalidRequest, NotReady, TrajgenError
+from trajgen.limits import DEFAULT_OPTIMIZE_TIME_MS
 
 # Histogram buckets from 50 microseconds to 5 seconds: planning work is sub-millisecond per row.
 LATENCY_BUCKETS_S = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25,
@@ -69,7 +73,7 @@ class Engine:
         self.batcher = Batcher(self._run_batch, config)
         # New variants compile here, one at a time, never on the batcher's device thread.
         self._compiler = ThreadPoolExecutor(max_workers=1, thread_name_prefix="trajgen-compile")
-        self._compiling: dict[Variant, asyncio.Future[None]] = {}
+        self._compiling: dict[tuple[Variant, int], asyncio.Future[None]] = {}
         self.ready = False
         self._rows_done = 0
         self._rows_padded = 0
@@ -99,48 +103,64 @@ class Engine:
         await self.batcher.stop(grace_s=grace_s)
         self._compiler.shutdown(wait=False, cancel_futures=True)
 
-    def _compile(self, variant: Variant) -> None:
-        """Worker thread: compile every bucket of variant and time it."""
+    def _compile(self, variant: Variant, rows: int | None) -> None:
+        """Compile thread: compile variant for the bucket of `rows` rows (None: every bucket)."""
         t0 = time.perf_counter()
-        self.planner.warmup([variant])
+        self.planner.warmup([variant], rows=rows)
         self.metrics.variant_compiles.observe(time.perf_counter() - t0)
 
-    async def _compiled(self, variant: Variant, timeout_s: float | None) -> float | None:
-        """Wait (up to timeout_s) until variant is compiled; returns the time left of timeout_s.
+    async def _compiled(self, variant: Variant, rows: int,
+                        timeout_s: float | None) -> float | None:
+        """Wait (up to timeout_s) until variant is compiled for `rows` rows; returns the time
+        left of timeout_s.
 
-        Requests of a cold variant share one compilation on the compile thread, so the device
-        thread never stalls on a compile and requests of warm variants are not held up. The
-        compilation goes on when a waiter's deadline passes: the variant is warm for the next.
+        A cold variant compiles on the compile thread, first the bucket this request runs in
+        (requests waiting for the same bucket share it), then its other buckets in the
+        background; the device thread never stalls on a compile for this request and requests
+        of warm variants are not held up. (A batch that coalesces rows into a bucket not
+        compiled yet still compiles it where it runs.) The compilation goes on when a waiter's
+        deadline passes: the variant is warm for the next request.
         """
-        if self.planner.is_warm(variant):
+        if self.planner.is_warm(variant, rows):
             return timeout_s
         t0 = time.monotonic()
-        future = self._compiling.get(variant)
+        key = (variant, bucket_for(min(rows, self.planner.buckets[-1]), self.planner.buckets))
+        future = self._compiling.get(key)
         if future is None:
-            future = asyncio.get_running_loop().run_in_executor(self._compiler, self._compile,
-                                                                variant)
-            self._compiling[variant] = future
-            future.add_done_callback(lambda _: self._compiling.pop(variant, None))
+            loop = asyncio.get_running_loop()
+            future = loop.run_in_executor(self._compiler, self._compile, variant, rows)
+            self._compiling[key] = future
+            future.add_done_callback(lambda _: self._compiling.pop(key, None))
+            # then every other bucket, behind it on the same thread; nobody waits for these
+            loop.run_in_executor(self._compiler, self._compile, variant, None)
         timeout = self.config.default_timeout_s if timeout_s is None else timeout_s
         try:
             await asyncio.wait_for(asyncio.shield(future), timeout)
         except TimeoutError:
             raise DeadlineExceeded(
                 f"the deadline ({timeout:.3g} s) passed while this variant (num_samples, "
-                "jacobians, refine_steps, vehicle) was compiled for its first use; it is being "
-                "compiled and later requests will not wait for it") from None
+                "jacobians, refine_steps, vehicle, speed profile) was compiled for its first "
+                "use; it is being compiled and later requests will not wait for it") from None
         return max(timeout - (time.monotonic() - t0), 1e-3)
 
     async def generate(self, goals: object, variant: Variant, *, timeout_s: float | None = None,
-                       priority: Priority = Priority.REALTIME) -> tuple[Plan, Timing]:
-        """Plan goals `(n, 3..5)` through the batcher. Raises the TrajgenError subclasses."""
+                       priority: Priority = Priority.REALTIME,
+                       profile: np.ndarray | None = None) -> tuple[Plan, Timing]:
+        """Plan goals `(n, 3..5)` through the batcher. Raises the TrajgenError subclasses.
+
+        `profile` is the `(6,)` columns of a speed profile (`controls.columns_for`), required
+        exactly when the variant has a speed profile; they travel with every goal row.
+        """
         if not self.ready:
             self.metrics.requests.labels("not_ready").inc()
             raise NotReady("the engine is not ready (warming up or draining)")
         try:
             variant.check()
-            rows = as_goal_array(goals, dtype=np.float32)
-            timeout_s = await self._compiled(variant, timeout_s)
+            if bool(variant.speed_profile) != (profile is not None):
+                raise InvalidRequest("a speed profile's kind and its numbers go together",
+                                     field="speed_profile")
+            rows = widen(as_goal_array(goals, dtype=np.float32), profile)
+            timeout_s = await self._compiled(variant, len(rows), timeout_s)
             result = await self.batcher.submit(rows, variant, timeout_s=timeout_s, priority=priority)
         except TrajgenError as exc:
             self.metrics.requests.labels(type(exc).__name__).inc()
@@ -155,11 +175,12 @@ class Engine:
         return plan, Timing(result.queue_s * 1e3, result.compute_s * 1e3, result.batch_rows)
 
     async def vjp(self, goals: object, state_cotangents: object, *, refine_steps: int = 0,
-                  timeout_s: float | None = None) -> np.ndarray:
+                  timeout_s: float | None = None, **controls: Any) -> np.ndarray:
         """`Planner.vjp` off the event loop: `(n, 5)` goal gradients. Raises TrajgenError types.
 
         The VJP is rare and not batched; it runs on a worker thread (JAX is thread-safe), not on
         the batcher's device thread, and gives up waiting after timeout_s (default the batcher's).
+        `controls` are Planner.vjp's control_cotangents, speed_profile and vehicle.
         """
         if not self.ready:
             self.metrics.requests.labels("not_ready").inc()
@@ -167,7 +188,7 @@ class Engine:
         timeout = self.config.default_timeout_s if timeout_s is None else timeout_s
         try:
             work = asyncio.to_thread(self.planner.vjp, goals, state_cotangents,
-                                     refine_steps=refine_steps)
+                                     refine_steps=refine_steps, **controls)
             try:
                 grads = await asyncio.wait_for(work, timeout)
             except TimeoutError:
@@ -177,6 +198,37 @@ class Engine:
             raise
         self.metrics.requests.labels("ok").inc()
         return grads
+
+    async def optimize(self, goals: object, cost: CostSpec, *, timeout_s: float | None = None,
+                       **options: Any) -> OptimizeResult:
+        """`optimize.optimize_goals` off the event loop, like `vjp`. Raises TrajgenError types.
+
+        `options` are optimize_goals' keywords (num_samples, refine_steps, vehicle, speed_profile,
+        max_steering_rate, max_lateral_accel, steps, step_size, time_budget_s). The deadline is
+        timeout_s, default the loop's time budget plus the batcher's default timeout; when it
+        passes the loop is told to stop after its current step and DeadlineExceeded is raised.
+        """
+        if not self.ready:
+            self.metrics.requests.labels("not_ready").inc()
+            raise NotReady("the engine is not ready (warming up or draining)")
+        budget_s = options.get("time_budget_s", DEFAULT_OPTIMIZE_TIME_MS / 1e3)
+        timeout = self.config.default_timeout_s + budget_s if timeout_s is None else timeout_s
+        stop = threading.Event()
+        try:
+            work = asyncio.to_thread(optimize_goals, self.planner, goals, cost, stop=stop,
+                                     **options)
+            try:
+                result = await asyncio.wait_for(work, timeout)
+            except TimeoutError:
+                raise DeadlineExceeded(
+                    f"the optimisation did not finish within {timeout:.3g} s") from None
+            finally:
+                stop.set()  # the worker thread stops after its current step if still running
+        except TrajgenError as exc:
+            self.metrics.requests.labels(type(exc).__name__).inc()
+            raise
+        self.metrics.requests.labels("ok").inc()
+        return result
 
     def health(self) -> dict[str, Any]:
         """Liveness: the device thread is alive and not stuck."""

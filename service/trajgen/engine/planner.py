@@ -4,6 +4,8 @@ goals `(B, 5)` float32 -> network (sparse IRBFN) -> optional damped Newton refin
 states -> endpoint error, flags -> optional Jacobians with respect to the goal, all inside one
 `jax.jit`. Goals outside the trained domain never get the network's extrapolation as a start:
 refinement starts them from the exact solver's own initial guess, and `in_domain` says so.
+With a speed profile the rows also carry its numbers (`(B, 11)`, `limits.PROFILE_COLUMNS`) and the
+function returns the controls and dynamic-limit flags too (`trajgen.core.profile`).
 """
 
 from __future__ import annotations
@@ -19,11 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from trajgen.core import solver, spiral
+from trajgen.core import profile, solver, spiral
+from trajgen.engine.controls import SpeedProfile, columns_for, kind_of, widen
 from trajgen.errors import InvalidRequest
 from trajgen.limits import (
     BUCKET_SIZES,
     DEFAULT_VEHICLE,
+    GOAL_COLUMNS,
+    PROFILE_COLUMNS,
     MAX_COMPILED_VARIANTS,
     MAX_NUM_SAMPLES,
     MAX_REFINE_STEPS,
@@ -45,13 +50,21 @@ class Variant:
       num_samples: states per trajectory (0 = none, else >= 2).
       jacobians: also return d(params)/d(goal) and d(states)/d(goal).
       refine_steps: damped Newton steps after the network (0 = raw network output).
-      vehicle: profile for the feasibility flag.
+      vehicle: profile for the feasibility flag (and the wheelbase of the steering controls).
+      speed_profile: the speed profile's kind (`profile.Kind`; NONE = no controls). Its numbers
+        and the dynamic limits are not part of the variant: they travel with the rows.
     """
 
     num_samples: int = 100
     jacobians: bool = False
     refine_steps: int = 0
     vehicle: VehicleProfile = DEFAULT_VEHICLE
+    speed_profile: profile.Kind = profile.Kind.NONE
+
+    @property
+    def row_width(self) -> int:
+        """Columns of the rows this variant's function takes: the goal, then the profile's."""
+        return len(GOAL_COLUMNS) + (len(PROFILE_COLUMNS) if self.speed_profile else 0)
 
     def check(self) -> None:
         """Raise InvalidRequest naming the field that is out of range."""
@@ -67,6 +80,9 @@ class Variant:
         if not (np.isfinite(v.max_steering_angle_rad) and 0 < v.max_steering_angle_rad < np.pi / 2):
             raise InvalidRequest("vehicle.max_steering_angle must be in (0, pi/2)",
                                  field="vehicle.max_steering_angle")
+        if self.speed_profile not in set(profile.Kind):
+            raise InvalidRequest(f"unknown speed profile kind {self.speed_profile!r}",
+                                 field="speed_profile.kind")
 
 
 class Plan(NamedTuple):
@@ -81,6 +97,12 @@ class Plan(NamedTuple):
       converged: `(n,)` max endpoint_error <= SERVING_TOLERANCE.
       jacobian_params: `(n, 5, 5)` d params / d goal (x, y, theta, kappa0, kappa_f), or None.
       jacobian_states: `(n, S, 4, 5)` d (x, y, theta, kappa) / d goal, or None.
+      controls: `(n, S, 5)` t, v, a, delta, delta_rate at the states (speed profile only).
+      profile_feasible: `(n,)` no dynamic limit violated (speed profile only).
+      limit_violated: `(n,)` int32 `profile.Limit` violated first along the arc length, 0 none.
+      violation_arc_length: `(n,)` arc length of that first violation, m; NaN when none.
+      jacobian_controls: `(n, S, 5, 5)` d (t, v, a, delta, delta_rate) / d goal (speed profile
+        and jacobians only).
     """
 
     params: np.ndarray
@@ -91,6 +113,11 @@ class Plan(NamedTuple):
     converged: np.ndarray
     jacobian_params: np.ndarray | None = None
     jacobian_states: np.ndarray | None = None
+    controls: np.ndarray | None = None
+    profile_feasible: np.ndarray | None = None
+    limit_violated: np.ndarray | None = None
+    violation_arc_length: np.ndarray | None = None
+    jacobian_controls: np.ndarray | None = None
 
 
 def _goal_params(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Variant,
@@ -113,6 +140,37 @@ def _trajectory(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Varia
     """One goal `(5,)` -> params `(5,)` and states `(S, 5)` (S = max(num_samples, 2))."""
     params = _goal_params(config, weights, variant, goal)
     return params, spiral.sample_states(params, max(variant.num_samples, 2))
+
+
+def controls_fn(variant: Variant):
+    """`(params (5,), profile row (6,)) -> (S, 5)` controls at the variant's S states (S >= 2)."""
+    kind, wheelbase = profile.Kind(variant.speed_profile), variant.vehicle.wheelbase_m
+    num_states = max(variant.num_samples, 2)
+
+    def controls(params: Array, row: Array) -> Array:
+        return profile.sample_controls(params, profile.inputs_from(row), num_states, kind=kind,
+                                       wheelbase=wheelbase)
+
+    return controls
+
+
+def _profile_outputs(variant: Variant, params: Array, profile_rows: Array,
+                     jacobian_params: Array | None) -> dict[str, Array]:
+    """Controls, limit checks and (with jacobian_params) d controls / d goal of a batch."""
+    controls_of = controls_fn(variant)
+    kind, wheelbase = profile.Kind(variant.speed_profile), variant.vehicle.wheelbase_m
+    s = variant.num_samples
+    check = jax.vmap(lambda p, q: profile.check_limits(p, profile.inputs_from(q), kind=kind,
+                                                       wheelbase=wheelbase))(params, profile_rows)
+    out = {"controls": jax.vmap(controls_of)(params, profile_rows)[:, :s],
+           "profile_feasible": check.feasible, "limit_violated": check.limit,
+           "violation_arc_length": check.arc_length}
+    if jacobian_params is not None:
+        # The controls depend on the goal through the params only (the row's numbers are fixed).
+        _, by_params = jax.vmap(lambda p, q: value_and_jacobian(
+            lambda pp: controls_of(pp, q)[:s])(p))(params, profile_rows)
+        out["jacobian_controls"] = jnp.einsum("nsij,njk->nsik", by_params, jacobian_params)
+    return out
 
 
 def value_and_jacobian(fn):
@@ -149,9 +207,14 @@ def in_model_domain(config: irbfn.IRBFNConfig, goals: Array) -> Array:
 
 
 def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
-    """The jitted `(weights, goals (B, 5) float32) -> dict of arrays` for one variant."""
+    """The jitted `(weights, rows (B, variant.row_width) float32) -> dict of arrays`.
 
-    def plan(weights: irbfn.Params, goals: Array) -> dict[str, Array]:
+    Rows are goals `(B, 5)`, followed with a speed profile by its per-row numbers `(B, 6)`.
+    """
+    width = len(GOAL_COLUMNS)
+
+    def plan(weights: irbfn.Params, rows: Array) -> dict[str, Array]:
+        goals = rows[:, :width]
         params_of = functools.partial(_goal_params, config, weights, variant)
         num_states = max(variant.num_samples, 2)
 
@@ -181,6 +244,9 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
             "feasible": jax.vmap(lambda p: spiral.is_feasible(p, variant.vehicle))(params),
             "converged": jnp.max(endpoint_error, axis=1) <= SERVING_TOLERANCE,
         })
+        if variant.speed_profile:
+            out.update(_profile_outputs(variant, params, rows[:, width:],
+                                        out.get("jacobian_params")))
         return out
 
     return jax.jit(plan)
@@ -192,7 +258,24 @@ def build_vjp_fn(config: irbfn.IRBFNConfig, variant: Variant):
     For a planning loss L(states), given dL/d(x, y, theta, kappa) at every state, returns
     dL/d(goal) by reverse mode through states, refinement and network: what lets a gradient flow
     from the planning loss to goal selection without shipping full Jacobians.
+
+    With a speed profile the function is `(weights, rows (B, 11), cotangents (B, S, 4),
+    control_cotangents (B, S, 5)) -> (B, 5)`: the loss may depend on the controls too.
     """
+    if variant.speed_profile:
+        controls_of = controls_fn(variant)
+        width = len(GOAL_COLUMNS)
+
+        def with_controls(weights: irbfn.Params, row: Array, cotangent: Array,
+                          control_cotangent: Array) -> Array:
+            def outputs_of(g):
+                params, states = _trajectory(config, weights, variant, g)
+                return states[:, 1:5], controls_of(params, row[width:])
+
+            _, pullback = jax.vjp(outputs_of, row[:width])
+            return pullback((cotangent, control_cotangent))[0]
+
+        return jax.jit(jax.vmap(with_controls, in_axes=(None, 0, 0, 0)))
 
     def one(weights: irbfn.Params, goal: Array, cotangent: Array) -> Array:
         def states_of(g):
@@ -202,6 +285,10 @@ def build_vjp_fn(config: irbfn.IRBFNConfig, variant: Variant):
         return pullback(cotangent)[0]
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+
+
+# Profile columns of the warm-up rows: valid for every kind (unused numbers are ignored).
+_WARMUP_PROFILE_ROW = np.array([1.0, 1.0, 1.0, 1.0, np.inf, np.inf])
 
 
 def _pad_rows(a: np.ndarray, size: int, *, edge: bool) -> np.ndarray:
@@ -233,7 +320,7 @@ class Planner:
         self.path = path
         # Variant or ("vjp", Variant) -> jitted function, least recently used first
         self._fns: OrderedDict[object, Any] = OrderedDict()
-        self._warm: set[Variant] = set()  # variants with every bucket compiled
+        self._warm: set[tuple[Variant, int]] = set()  # (variant, bucket) pairs compiled
         self._lock = threading.Lock()
         self.compiles = 0  # how many (bucket, variant) shapes were compiled; tests check it
 
@@ -256,49 +343,67 @@ class Planner:
                 self._fns[key] = build()
                 while len(self._fns) > MAX_COMPILED_VARIANTS:
                     evicted, _ = self._fns.popitem(last=False)
-                    self._warm.discard(evicted)
+                    self._warm = {pair for pair in self._warm if pair[0] != evicted}
             return self._fns[key]
 
-    def is_warm(self, variant: Variant) -> bool:
-        """Every bucket of `variant` is compiled: running it costs no compilation."""
-        with self._lock:
-            return variant in self._warm and variant in self._fns
+    def _sizes(self, rows: int | None) -> tuple[int, ...]:
+        """Every bucket (rows None) or the one bucket a batch of `rows` rows runs in."""
+        return self.buckets if rows is None else (bucket_for(min(rows, self.buckets[-1]),
+                                                             self.buckets),)
 
-    def run_bucket(self, goals: np.ndarray, variant: Variant) -> tuple[dict[str, np.ndarray], int]:
-        """Plan up to the largest bucket of float32 goal rows, padded to their bucket.
+    def is_warm(self, variant: Variant, rows: int | None = None) -> bool:
+        """Running `variant` costs no compilation: for every bucket, or for `rows` rows."""
+        with self._lock:
+            return variant in self._fns and all((variant, size) in self._warm
+                                                for size in self._sizes(rows))
+
+    def run_bucket(self, rows: np.ndarray, variant: Variant) -> tuple[dict[str, np.ndarray], int]:
+        """Plan up to the largest bucket of float32 rows, padded to their bucket.
 
         Args:
-          goals: `(rows, 5)` float32, rows <= max bucket.
+          rows: `(n, variant.row_width)` float32 (goals, then the profile's numbers), n <= max
+            bucket.
         Returns:
-          (arrays with leading dim rows, padded rows).
+          (arrays with leading dim n, padded rows).
         """
-        rows = goals.shape[0]
-        size = bucket_for(rows, self.buckets)
-        padded = _pad_rows(goals, size, edge=True)
+        if rows.ndim != 2 or rows.shape[1] != variant.row_width:
+            raise ValueError(f"rows must have shape (n, {variant.row_width}) for this variant, "
+                             f"got {rows.shape}")
+        n = rows.shape[0]
+        size = bucket_for(n, self.buckets)
+        padded = _pad_rows(rows, size, edge=True)
         fn = self._compiled(variant, lambda: build_plan_fn(self.config, variant))
         before = fn._cache_size()
         out = fn(self.weights, jnp.asarray(padded, jnp.float32))
         if fn._cache_size() != before:
             self.compiles += 1
-        return {k: np.asarray(v)[:rows] for k, v in out.items()}, size
+        return {k: np.asarray(v)[:n] for k, v in out.items()}, size
 
-    def warmup(self, variants: list[Variant] | None = None) -> None:
-        """Compile every bucket for each variant (default: the plain default variant).
+    def warmup(self, variants: list[Variant] | None = None, *, rows: int | None = None) -> None:
+        """Compile each variant (default: the plain default variant) for every bucket, or only
+        for the bucket of `rows` rows; buckets already compiled are skipped.
 
         Thread-safe, and may run beside `run_bucket` on another thread (the engine compiles a
         new variant on a worker thread while the device thread serves the warm ones).
         """
         for variant in variants or [Variant()]:
             variant.check()
-            for size in self.buckets:
-                self.run_bucket(np.tile(np.array([[5.0, 0.0, 0.0, 0.0, 0.0]], np.float32), (size, 1)),
-                                variant)
-            with self._lock:
-                if variant in self._fns:
-                    self._warm.add(variant)
+            row = np.concatenate([[5.0, 0.0, 0.0, 0.0, 0.0],
+                                  _WARMUP_PROFILE_ROW if variant.speed_profile else []])
+            self._compiled(variant, lambda: build_plan_fn(self.config, variant))  # a use (LRU)
+            for size in self._sizes(rows):
+                if self.is_warm(variant, size):
+                    continue
+                self.run_bucket(np.tile(row.astype(np.float32)[None], (size, 1)), variant)
+                with self._lock:
+                    if variant in self._fns:
+                        self._warm.add((variant, size))
 
     def generate(self, goals: object, num_samples: int = 100, jacobians: bool = False,
-                 refine_steps: int = 0, vehicle: VehicleProfile | None = None) -> Plan:
+                 refine_steps: int = 0, vehicle: VehicleProfile | None = None, *,
+                 speed_profile: SpeedProfile | None = None,
+                 max_steering_rate: float | None = None,
+                 max_lateral_accel: float | None = None) -> Plan:
         """Trajectories for goals.
 
         Args:
@@ -306,25 +411,38 @@ class Planner:
           num_samples: states per trajectory (0 = none).
           jacobians: also return Jacobians with respect to the goals.
           refine_steps: Newton steps after the network.
-          vehicle: feasibility profile (default F1TENTH).
+          vehicle: feasibility profile (default F1TENTH); its wheelbase steers the controls.
+          speed_profile: with one, the plan also has `controls` (t, v, a, delta, delta_rate at
+            each state), the dynamic-limit flags and, with jacobians, `jacobian_controls`.
+          max_steering_rate: rad/s limit on |d delta / dt| (needs speed_profile; None: none).
+          max_lateral_accel: m/s^2 limit on v^2 |kappa| (needs speed_profile; None: none).
         Returns:
           `Plan`. Raises InvalidRequest for bad goals or options.
         """
-        variant = Variant(num_samples, bool(jacobians), int(refine_steps), vehicle or DEFAULT_VEHICLE)
+        columns = columns_for(speed_profile, max_steering_rate=max_steering_rate,
+                              max_lateral_accel=max_lateral_accel)
+        variant = Variant(num_samples, bool(jacobians), int(refine_steps),
+                          vehicle or DEFAULT_VEHICLE, kind_of(speed_profile))
         variant.check()
-        rows = solver.as_goal_array(goals, dtype=np.float32)
+        rows = widen(solver.as_goal_array(goals, dtype=np.float32), columns)
         step = self.buckets[-1]
         parts = [self.run_bucket(rows[i:i + step], variant)[0] for i in range(0, len(rows), step)]
         merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         return Plan(**merged)
 
-    def vjp(self, goals: object, state_cotangents: object, *, refine_steps: int = 0) -> np.ndarray:
+    def vjp(self, goals: object, state_cotangents: object, *, refine_steps: int = 0,
+            control_cotangents: object | None = None, speed_profile: SpeedProfile | None = None,
+            vehicle: VehicleProfile | None = None) -> np.ndarray:
         """Gradient of a planning loss with respect to the goals.
 
         Args:
           goals: `(n, 3..5)`.
           state_cotangents: `(n, S, 4)` dL/d(x, y, theta, kappa) at S = num_samples states.
           refine_steps: as in `generate`.
+          control_cotangents: `(n, S, 5)` dL/d(t, v, a, delta, delta_rate) at the same states
+            (needs speed_profile; default zeros).
+          speed_profile: the profile the controls follow.
+          vehicle: its wheelbase steers the controls (default F1TENTH).
         Returns:
           `(n, 5)` dL/d(x, y, theta, kappa0, kappa_f).
         """
@@ -335,14 +453,31 @@ class Planner:
                                  f"{rows.shape[0]}, got {cot.shape}", field="state_cotangents")
         if not np.isfinite(cot).all():
             raise InvalidRequest("state_cotangents must be finite", field="state_cotangents")
-        variant = Variant(cot.shape[1], False, int(refine_steps))
+        if control_cotangents is not None and speed_profile is None:
+            raise InvalidRequest("control_cotangents need a speed_profile",
+                                 field="control_cotangents")
+        columns = columns_for(speed_profile)
+        variant = Variant(cot.shape[1], False, int(refine_steps), vehicle or DEFAULT_VEHICLE,
+                          kind_of(speed_profile))
         variant.check()
+        args = [widen(rows, columns), cot]
+        if columns is not None:
+            ccot = (np.zeros((*cot.shape[:2], 5), np.float32) if control_cotangents is None
+                    else np.asarray(control_cotangents, dtype=np.float32))
+            if ccot.shape != (*cot.shape[:2], 5):
+                raise InvalidRequest(f"control_cotangents must have shape (n, num_samples, 5) = "
+                                     f"{(*cot.shape[:2], 5)}, got {ccot.shape}",
+                                     field="control_cotangents")
+            if not np.isfinite(ccot).all():
+                raise InvalidRequest("control_cotangents must be finite",
+                                     field="control_cotangents")
+            args.append(ccot)
         fn = self._compiled(("vjp", variant), lambda: build_vjp_fn(self.config, variant))
         step = self.buckets[-1]
         out = []
         for i in range(0, len(rows), step):
-            g, c = rows[i:i + step], cot[i:i + step]
-            size = bucket_for(len(g), self.buckets)
-            grads = fn(self.weights, _pad_rows(g, size, edge=True), _pad_rows(c, size, edge=False))
-            out.append(np.asarray(grads)[: len(g)])
+            size = bucket_for(min(step, len(rows) - i), self.buckets)
+            chunk = [_pad_rows(a[i:i + step], size, edge=k == 0) for k, a in enumerate(args)]
+            grads = fn(self.weights, *chunk)
+            out.append(np.asarray(grads)[: min(step, len(rows) - i)])
         return np.concatenate(out)

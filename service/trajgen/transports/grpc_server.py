@@ -12,11 +12,12 @@ from __future__ import annotations
 import functools
 import hmac
 from collections.abc import AsyncIterator
-from typing import Any
+from typing import Any, NamedTuple
 
 import grpc
 import numpy as np
 from google.protobuf import json_format, struct_pb2
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
@@ -24,10 +25,17 @@ from grpc_reflection.v1alpha import reflection
 from trajgen import limits
 from trajgen.config import Settings
 from trajgen.engine.engine import Engine
-from trajgen.errors import InvalidRequest, TrajgenError, Unauthenticated
+from trajgen.errors import (
+    DeadlineExceeded,
+    InvalidRequest,
+    Overloaded,
+    StartupError,
+    TrajgenError,
+    Unauthenticated,
+)
 from trajgen.transports import schema
 from trajgen.transports.errors import lookup
-from trajgen.transports.proto_codec import encode_plan, model_ref_message
+from trajgen.transports.proto_codec import encode_optimize, encode_plan, model_ref_message
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2 as pb
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2_grpc as pb_grpc
 
@@ -61,8 +69,70 @@ def generate_request_dict(message: pb.GenerateRequest,
     if message.HasField("num_samples"):
         data["num_samples"] = message.num_samples
     if message.HasField("vehicle"):
-        data["vehicle"] = {"wheelbase": message.vehicle.wheelbase_m,
-                           "max_steering_angle": message.vehicle.max_steering_angle_rad}
+        data["vehicle"] = _vehicle(message.vehicle)
+    if message.HasField("speed_profile"):
+        data["speed_profile"] = _speed_profile(message.speed_profile)
+    timeout = _timeout_ms(message, context)
+    if timeout is not None:
+        data["timeout_ms"] = timeout
+    return data
+
+
+_SPEED_PROFILE_KINDS = {pb.SPEED_PROFILE_KIND_CONSTANT: "constant",
+                        pb.SPEED_PROFILE_KIND_TRAPEZOIDAL: "trapezoidal",
+                        pb.SPEED_PROFILE_KIND_LINEAR: "linear"}
+
+
+def _optional(message: Any, names: tuple[tuple[str, str], ...]) -> dict[str, Any]:
+    """{rest_name: value} of the (proto_name, rest_name) optional fields that are set."""
+    return {rest: getattr(message, name) for name, rest in names if message.HasField(name)}
+
+
+def _vehicle(message: pb.Vehicle) -> dict[str, Any]:
+    return {"wheelbase": message.wheelbase_m, "max_steering_angle": message.max_steering_angle_rad,
+            **_optional(message, (("max_steering_rate_rad_s", "max_steering_rate"),
+                                  ("max_lateral_accel_mps2", "max_lateral_accel")))}
+
+
+def _speed_profile(message: pb.SpeedProfile) -> dict[str, Any]:
+    # An unknown or unset kind stays a number, which the REST model rejects naming the field.
+    return {"kind": _SPEED_PROFILE_KINDS.get(message.kind, str(message.kind)),
+            "v0": message.v0_mps,
+            **_optional(message, (("vf_mps", "vf"), ("a_max_mps2", "a_max"),
+                                  ("v_max_mps", "v_max")))}
+
+
+def _points(points: Any, names: tuple[str, ...]) -> list[dict[str, float]]:
+    return [{k: getattr(p, k) for k in names} for p in points]
+
+
+def optimize_request_dict(message: pb.OptimizeGoalsRequest,
+                          context: grpc.aio.ServicerContext) -> dict[str, Any]:
+    """An OptimizeGoalsRequest as the REST body it means (validated by schema.OptimizeRequest)."""
+    data: dict[str, Any] = {"goals": _goals(message), "refine_steps": message.refine_steps,
+                            **_optional(message, (("num_samples", "num_samples"),
+                                                  ("steps", "steps"), ("step_size", "step_size"),
+                                                  ("time_budget_ms", "time_budget_ms")))}
+    if message.HasField("vehicle"):
+        data["vehicle"] = _vehicle(message.vehicle)
+    if message.HasField("speed_profile"):
+        data["speed_profile"] = _speed_profile(message.speed_profile)
+    cost: dict[str, Any] = {}
+    c = message.cost
+    if c.HasField("tracking"):
+        cost["tracking"] = {"polyline": _points(c.tracking.polyline, ("x", "y")),
+                            **_optional(c.tracking, (("weight", "weight"),))}
+    if c.HasField("obstacles"):
+        cost["obstacles"] = {"circles": _points(c.obstacles.circles, ("x", "y", "radius")),
+                             **_optional(c.obstacles, (("margin", "margin"), ("weight", "weight")))}
+    if c.HasField("smoothness"):
+        cost["smoothness"] = {"curvature_weight": c.smoothness.curvature_weight,
+                              "steering_rate_weight": c.smoothness.steering_rate_weight}
+    if c.HasField("preferred_goal"):
+        pg = c.preferred_goal
+        cost["preferred_goal"] = {"x": pg.x, "y": pg.y, "theta": pg.theta,
+                                  **_optional(pg, (("weight", "weight"),))}
+    data["cost"] = cost
     timeout = _timeout_ms(message, context)
     if timeout is not None:
         data["timeout_ms"] = timeout
@@ -79,6 +149,16 @@ def vjp_request_dict(message: pb.ComputeVjpRequest,
                              f"numbers (num_samples >= 2), got {cot.size}", field="state_cotangents")
     data: dict[str, Any] = {"goals": _goals(message), "refine_steps": message.refine_steps,
                             "state_cotangents": cot.reshape(n, s, 4).tolist()}
+    if message.HasField("speed_profile"):
+        data["speed_profile"] = _speed_profile(message.speed_profile)
+    if message.HasField("vehicle"):
+        data["vehicle"] = _vehicle(message.vehicle)
+    if len(message.control_cotangents):
+        ccot = np.asarray(message.control_cotangents, np.float64)
+        if ccot.size != n * s * 5:
+            raise InvalidRequest(f"control_cotangents must hold n x num_samples x 5 = {n} x {s} x "
+                                 f"5 numbers, got {ccot.size}", field="control_cotangents")
+        data["control_cotangents"] = ccot.reshape(n, s, 5).tolist()
     timeout = _timeout_ms(message, context)
     if timeout is not None:
         data["timeout_ms"] = timeout
@@ -100,14 +180,82 @@ async def _abort(context: grpc.aio.ServicerContext, exc: BaseException) -> None:
     await context.abort(row.grpc_code, detail)
 
 
+class _Undecodable(NamedTuple):
+    """Request bytes that do not parse as the method's message; the handler answers
+    INVALID_ARGUMENT (a raising deserializer makes gRPC answer UNKNOWN, or fail a stream)."""
+
+    type_name: str
+
+
+def _lenient(message_type: Any):
+    """A request deserializer that never raises."""
+    def parse(data: bytes) -> Any:
+        try:
+            return message_type.FromString(data)
+        except DecodeError:
+            return _Undecodable(message_type.DESCRIPTOR.full_name)
+
+    return parse
+
+
+def _decoded(request: Any) -> Any:
+    if isinstance(request, _Undecodable):
+        raise InvalidRequest(f"the request bytes are not a valid {request.type_name} message",
+                             field="body")
+    return request
+
+
+def _add_servicer(servicer: Any, server: grpc.aio.Server) -> None:
+    """Like the generated add_TrajectoryServiceServicer_to_server, for every method of the
+    service descriptor, but with request parsing that never raises (`_lenient`)."""
+    service = pb.DESCRIPTOR.services_by_name["TrajectoryService"]
+    factories = {(False, False): grpc.unary_unary_rpc_method_handler,
+                 (False, True): grpc.unary_stream_rpc_method_handler,
+                 (True, False): grpc.stream_unary_rpc_method_handler,
+                 (True, True): grpc.stream_stream_rpc_method_handler}
+    handlers = {}
+    for method in service.methods:
+        factory = factories[(method.client_streaming, method.server_streaming)]
+        handlers[method.name] = factory(
+            getattr(servicer, method.name),
+            request_deserializer=_lenient(getattr(pb, method.input_type.name)),
+            response_serializer=getattr(pb, method.output_type.name).SerializeToString)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service.full_name,
+                                                                          handlers),))
+    server.add_registered_method_handlers(service.full_name, handlers)
+
+
+class _InFlight:
+    """Requests being worked on; entering beyond `limit` raises Overloaded (limits.py says why)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.count = 0
+
+    def __enter__(self) -> None:
+        if self.count >= self.limit:
+            raise Overloaded(f"{self.count} requests in progress (limit {self.limit}); "
+                             "retry shortly", retry_after_s=limits.IN_FLIGHT_RETRY_AFTER_S)
+        self.count += 1
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.count -= 1
+
+
 def _rpc(method):
-    """Auth check, then the handler; every exception through the error table."""
+    """Auth check, in-flight bound, then the handler; every exception through the error table."""
 
     @functools.wraps(method)
     async def wrapper(self: TrajectoryServicer, request: Any, context: grpc.aio.ServicerContext):
         try:
             self._check_token(context)
-            return await method(self, request, context)
+            remaining = context.time_remaining()
+            if remaining is not None and remaining <= 0:
+                # It waited in gRPC's queue past its deadline (overload): the caller has given
+                # up, so spend nothing on it.
+                raise DeadlineExceeded("the deadline passed before the server could read the call")
+            with self._in_flight:
+                return await method(self, _decoded(request), context)
         except Exception as exc:  # noqa: BLE001 - the table decides; unmapped is INTERNAL
             await _abort(context, exc)
 
@@ -123,6 +271,7 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
         self.model = schema.model_ref(engine.planner)
         token = settings.api_token.get_secret_value() if settings.api_token else None
         self._token = token.encode() if token else None
+        self._in_flight = _InFlight(settings.grpc.max_in_flight)
 
     def _check_token(self, context: grpc.aio.ServicerContext) -> None:
         if self._token is None:
@@ -141,7 +290,8 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
         body = schema.validate(schema.GenerateRequest, generate_request_dict(request, context))
         plan, timing = await self.engine.generate(body.goal_array(), body.variant(),
                                                   timeout_s=body.timeout_s,
-                                                  priority=body.priority_level())
+                                                  priority=body.priority_level(),
+                                                  profile=body.profile_columns())
         return encode_plan(plan, timing, self.model, request.request_id,
                            states_bytes=request.states_encoding == pb.STATES_ENCODING_FLOAT32_LE)
 
@@ -155,7 +305,9 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
         try:
             self._check_token(context)
             async for request in request_iterator:
-                yield await self._generate(request, context)
+                with self._in_flight:  # per message; not held while the answer waits to be sent
+                    response = await self._generate(_decoded(request), context)
+                yield response
         except Exception as exc:  # noqa: BLE001
             await _abort(context, exc)
 
@@ -170,8 +322,16 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
     async def ComputeVjp(self, request, context):
         body = schema.validate(schema.VjpRequest, vjp_request_dict(request, context))
         grads = await self.engine.vjp(body.goal_array(), body.cotangent_array(),
-                                      refine_steps=body.refine_steps, timeout_s=body.timeout_s)
+                                      refine_steps=body.refine_steps, timeout_s=body.timeout_s,
+                                      **body.control_options())
         return pb.ComputeVjpResponse(model=model_ref_message(self.model), goal_gradients=grads.ravel())
+
+    @_rpc
+    async def OptimizeGoals(self, request, context):
+        body = schema.validate(schema.OptimizeRequest, optimize_request_dict(request, context))
+        result = await self.engine.optimize(body.goal_array(), body.cost_spec(),
+                                            timeout_s=body.timeout_s, **body.options())
+        return encode_optimize(result, self.model)
 
 
 class Health:
@@ -197,15 +357,22 @@ def create_server(settings: Settings, engine: Engine) -> tuple[grpc.aio.Server, 
     server = grpc.aio.server(options=[
         ("grpc.max_receive_message_length", settings.grpc.max_receive_message_bytes),
         ("grpc.max_send_message_length", settings.grpc.max_send_message_bytes),
+        # gRPC sets SO_REUSEPORT by default: a second server on a port in use would then start
+        # and share the port silently instead of failing.
+        ("grpc.so_reuseport", 0),
     ])
-    pb_grpc.add_TrajectoryServiceServicer_to_server(TrajectoryServicer(settings, engine), server)
+    _add_servicer(TrajectoryServicer(settings, engine), server)
     health = Health()
     health_pb2_grpc.add_HealthServicer_to_server(health.servicer, server)
     reflection.enable_server_reflection(
         (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
          reflection.SERVICE_NAME), server)
     host = settings.host
-    port = server.add_insecure_port(f"[{host}]:{settings.grpc.port}" if ":" in host
-                                    else f"{host}:{settings.grpc.port}")
+    address = f"[{host}]:{settings.grpc.port}" if ":" in host else f"{host}:{settings.grpc.port}"
+    try:
+        port = server.add_insecure_port(address)
+    except RuntimeError as exc:  # grpc's message only says "Failed to bind"
+        raise StartupError(f"gRPC cannot listen on {address}: the port is in use or the address "
+                           "is not one of this host's") from exc
     server.trajgen_health = health  # type: ignore[attr-defined]
     return server, port

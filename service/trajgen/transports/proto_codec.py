@@ -35,12 +35,21 @@ def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, 
     if with_jacobians:
         jp = plan.jacobian_params.reshape(n, -1).tolist()
         js = plan.jacobian_states.reshape(n, -1).tolist()
+    with_profile = plan.controls is not None
+    if with_profile:
+        controls = plan.controls.transpose(0, 2, 1).tolist() if has_states else None
+        limit, arc = plan.limit_violated.tolist(), plan.violation_arc_length.tolist()
+        profile_ok = plan.profile_feasible.tolist()
+        jc = (plan.jacobian_controls.reshape(n, -1).tolist()
+              if with_jacobians and plan.jacobian_controls is not None else None)
     response = pb.GenerateResponse(
         model=model_ref_message(model), request_id=request_id,
         timing=pb.Timing(queue_ms=timing.queue_ms, compute_ms=timing.compute_ms,
                          batch_rows=int(timing.batch_rows)), num_samples=num_samples)
     if states_bytes and num_samples:
         response.states_float32_le = np.ascontiguousarray(plan.states, "<f4").tobytes()
+        if with_profile:
+            response.controls_float32_le = np.ascontiguousarray(plan.controls, "<f4").tobytes()
     for i in range(n):
         p, e = params[i], errors[i]
         t = response.trajectories.add(
@@ -57,4 +66,49 @@ def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, 
         if with_jacobians:
             t.jacobians.params[:] = jp[i]
             t.jacobians.states[:] = js[i]
+        if with_profile:
+            t.profile_feasible = bool(profile_ok[i])
+            t.limit_violated = limit[i]
+            if limit[i]:
+                t.violation_arc_length_m = arc[i]
+            if controls is not None:
+                c = controls[i]
+                t.controls.t_s[:] = c[0]
+                t.controls.v_mps[:] = c[1]
+                t.controls.a_mps2[:] = c[2]
+                t.controls.delta_rad[:] = c[3]
+                t.controls.delta_rate_rad_s[:] = c[4]
+            if jc is not None:
+                t.jacobians.controls[:] = jc[i]
     return response
+
+
+_STOPPED = {"steps": pb.OPTIMIZE_STOP_STEPS, "time_budget": pb.OPTIMIZE_STOP_TIME_BUDGET,
+            "cancelled": pb.OPTIMIZE_STOP_CANCELLED}
+
+
+def _cost_terms(terms: np.ndarray) -> pb.CostTerms:
+    """`(n, 5)` in the order of optimize.TERM_NAMES -> CostTerms."""
+    cols = np.ascontiguousarray(terms.T).tolist()
+    return pb.CostTerms(tracking=cols[0], obstacles=cols[1], curvature=cols[2],
+                        steering_rate=cols[3], preferred_goal=cols[4])
+
+
+def encode_optimize(result: Any, model: dict[str, str]) -> pb.OptimizeGoalsResponse:
+    """An optimize.OptimizeResult -> OptimizeGoalsResponse (trajectories as in encode_plan)."""
+    plan = encode_plan(result.plan, _NoTiming(), model, 0)
+    return pb.OptimizeGoalsResponse(
+        model=model_ref_message(model),
+        goals=[pb.Goal(x=g[0], y=g[1], theta=g[2], kappa0=g[3], kappa_f=g[4])
+               for g in result.goals.tolist()],
+        trajectories=plan.trajectories, cost_history=result.cost_history.ravel().tolist(),
+        initial_terms=_cost_terms(result.initial_terms),
+        final_terms=_cost_terms(result.final_terms), final_cost=result.final_cost.tolist(),
+        best_index=int(result.best_index), steps=int(result.steps),
+        stopped=_STOPPED[result.stopped], elapsed_ms=result.elapsed_s * 1e3,
+        compile_ms=result.compile_s * 1e3, num_samples=plan.num_samples)
+
+
+class _NoTiming:
+    queue_ms = compute_ms = 0.0
+    batch_rows = 0

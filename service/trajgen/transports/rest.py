@@ -7,26 +7,34 @@ app answers 401 (bearer token, when auth is on) and 413 (body size) before a bod
 from __future__ import annotations
 
 import hmac
+from pathlib import Path
 from typing import Any
 
 import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, Response
+from fastapi.responses import FileResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException
 from starlette.middleware.cors import CORSMiddleware
+from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from trajgen.config import Settings
 from trajgen.engine.engine import Engine
-from trajgen.errors import TrajgenError
+from trajgen import limits
+from trajgen.errors import Overloaded, TrajgenError
 from trajgen.transports import schema
 from trajgen.transports.errors import PROBLEM_CONTENT_TYPE, lookup, problem, problem_for
 from trajgen.transports.proto_codec import PROTOBUF_CONTENT_TYPE, encode_plan
 
-# Probes and scrapes never need the token (a kubelet or Prometheus has none).
-AUTH_EXEMPT_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})
+# Probes and scrapes never need the token (a kubelet or Prometheus has none); nor does the
+# dashboard page and its files, which hold no data (the page sends the token on its API calls).
+AUTH_EXEMPT_PATHS = frozenset({"/healthz", "/readyz", "/metrics", "/"})
+# A prefix is safe to exempt: routing sees the same raw path, so "/static/../v1/model" reaches
+# StaticFiles (which refuses to leave its directory), never a route.
+AUTH_EXEMPT_PREFIXES = ("/static/",)
+STATIC_DIR = Path(__file__).parent / "static"
 _ORJSON = orjson.OPT_SERIALIZE_NUMPY
 
 
@@ -42,6 +50,10 @@ def _problem_response(body: dict[str, Any], headers: dict[str, str] | None = Non
                     media_type=PROBLEM_CONTENT_TYPE)
 
 
+def _auth_exempt(path: str) -> bool:
+    return path in AUTH_EXEMPT_PATHS or path.startswith(AUTH_EXEMPT_PREFIXES)
+
+
 def _error_response(exc: BaseException) -> Response:
     body = problem_for(exc)
     headers = None
@@ -52,18 +64,28 @@ def _error_response(exc: BaseException) -> Response:
 
 
 class _Guard:
-    """Bearer token (constant-time compare) and body-size limit, ahead of routing and parsing."""
+    """Bearer token (constant-time compare), body-size limit and in-flight bound, ahead of routing
+    and parsing.
 
-    def __init__(self, app: ASGIApp, *, token: str | None, max_body_bytes: int) -> None:
+    In flight = a POST whose body has fully arrived and whose response has not started: the part
+    that costs CPU (parse, validate, plan, encode). A POST arriving while `max_in_flight` are in
+    flight gets 429 at once, without its body being read. A client still sending its body, or
+    slowly reading its response, holds no slot, so slow clients cannot lock others out.
+    """
+
+    def __init__(self, app: ASGIApp, *, token: str | None, max_body_bytes: int,
+                 max_in_flight: int = limits.MAX_IN_FLIGHT_REQUESTS) -> None:
         self.app = app
         self.token = token.encode() if token else None
         self.max_body_bytes = max_body_bytes
+        self.max_in_flight = max_in_flight
+        self.in_flight = 0
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         headers = dict(scope["headers"])
-        if self.token is not None and scope["path"] not in AUTH_EXEMPT_PATHS \
+        if self.token is not None and not _auth_exempt(scope["path"]) \
                 and scope["method"] != "OPTIONS":
             given = headers.get(b"authorization", b"")
             scheme, _, value = given.partition(b" ")
@@ -74,19 +96,42 @@ class _Guard:
         length = headers.get(b"content-length")
         if length is not None and length.isdigit() and int(length) > self.max_body_bytes:
             return await self._too_large(scope, receive, send)
+        if scope["method"] == "POST" and self.in_flight >= self.max_in_flight:
+            busy = Overloaded(f"{self.in_flight} requests in progress (limit "
+                              f"{self.max_in_flight}); retry shortly",
+                              retry_after_s=limits.IN_FLIGHT_RETRY_AFTER_S)
+            return await _error_response(busy)(scope, receive, send)
         seen = 0
         limit = self.max_body_bytes
+        counting = False
+
+        def release() -> None:
+            nonlocal counting
+            if counting:
+                counting = False
+                self.in_flight -= 1
 
         async def counted() -> dict[str, Any]:
-            nonlocal seen
+            nonlocal seen, counting
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > limit:  # chunked bodies without Content-Length
                     raise HTTPException(413, f"request body larger than {limit} bytes")
+                if not message.get("more_body", False) and not counting:
+                    counting = True
+                    self.in_flight += 1
             return message
 
-        await self.app(scope, counted, send)
+        async def sending(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start":
+                release()  # the CPU work is done; a slow reader must not hold a slot
+            await send(message)
+
+        try:
+            await self.app(scope, counted, sending)
+        finally:
+            release()
 
     async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
         body = problem(413, f"request body larger than {self.max_body_bytes} bytes",
@@ -132,7 +177,8 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         """
         plan, timing = await engine.generate(body.goal_array(), body.variant(),
                                              timeout_s=body.timeout_s,
-                                             priority=body.priority_level())
+                                             priority=body.priority_level(),
+                                             profile=body.profile_columns())
         if PROTOBUF_CONTENT_TYPE in request.headers.get("accept", ""):
             message = encode_plan(plan, timing, model, 0)
             return Response(message.SerializeToString(), media_type=PROTOBUF_CONTENT_TYPE)
@@ -143,8 +189,20 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
     async def vjp(body: schema.VjpRequest) -> OrjsonResponse:
         """Gradient of a loss of the states with respect to the goals (reverse mode)."""
         grads = await engine.vjp(body.goal_array(), body.cotangent_array(),
-                                 refine_steps=body.refine_steps, timeout_s=body.timeout_s)
+                                 refine_steps=body.refine_steps, timeout_s=body.timeout_s,
+                                 **body.control_options())
         return OrjsonResponse({"model": model, "goal_gradients": grads})
+
+    @app.post("/v1/goals:optimize", response_class=OrjsonResponse,
+              responses={200: {"model": schema.OptimizeResponse}, **errors})
+    async def optimize_goals(body: schema.OptimizeRequest) -> OrjsonResponse:
+        """Improve candidate goals by gradient steps on a cost of their trajectories.
+
+        See docs/goal-selection.md for the cost terms, the loop and its bounds.
+        """
+        result = await engine.optimize(body.goal_array(), body.cost_spec(),
+                                       timeout_s=body.timeout_s, **body.options())
+        return OrjsonResponse(schema.optimize_to_dict(result, model))
 
     @app.get("/v1/model", response_class=OrjsonResponse)
     async def get_model() -> OrjsonResponse:
@@ -168,14 +226,16 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
         """Prometheus metrics of the engine."""
         return Response(generate_latest(engine.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
-    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
-    async def index() -> HTMLResponse:
-        return HTMLResponse("<!doctype html><title>trajgen</title><h1>trajgen</h1>"
-                            "<p>The dashboard comes with issue 6. Meanwhile see "
-                            "<a href='docs'>/docs</a>.</p>")
+    @app.get("/", include_in_schema=False)
+    async def index() -> FileResponse:
+        """The dashboard (plain HTML/JS under /static, same origin: no CORS needed)."""
+        return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     token = settings.api_token.get_secret_value() if settings.api_token else None
-    app.add_middleware(_Guard, token=token, max_body_bytes=settings.http.max_body_bytes)
+    app.add_middleware(_Guard, token=token, max_body_bytes=settings.http.max_body_bytes,
+                       max_in_flight=settings.http.max_in_flight)
     if settings.http.cors_origins:  # outermost, so 401/413 answers carry the CORS headers too
         app.add_middleware(CORSMiddleware, allow_origins=settings.http.cors_origins,
                            allow_methods=["GET", "POST"],

@@ -1,6 +1,7 @@
 """Both transports over one engine on one event loop: what `trajgen serve` runs (and tests too).
 
-Start-up: bind REST and gRPC (readiness 503, health NOT_SERVING), compile every bucket on a worker
+Start-up: check the compile cache, bind REST and gRPC (either fails: StartupError, and nothing is
+left bound), readiness 503 and health NOT_SERVING, compile every bucket on a worker
 thread (the loop keeps answering probes), start the engine, then turn ready on. Shutdown (the
 `stop` event; SIGTERM/SIGINT in `trajgen serve`): readiness 503 and health NOT_SERVING at once,
 queued work finishes within drain_grace_s, then both servers close.
@@ -11,12 +12,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import os
+import socket
+import stat
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import NamedTuple
 
 import uvicorn
 
 from trajgen.config import Settings
+from trajgen.errors import StartupError
 from trajgen.engine.engine import Engine
 from trajgen.engine.planner import Planner, Variant
 
@@ -29,6 +36,46 @@ class Ports(NamedTuple):
 
     http: int
     grpc: int | None
+
+
+def prepare_compile_cache(path: Path) -> None:
+    """Check that `path` is a directory this process can write and others cannot, then turn the
+    persistent JAX compilation cache on there (process-wide). Raises StartupError.
+
+    JAX loads compiled executables from the cache without verifying them (its docs: a cache
+    others can write to lets them run code in this process), so a world-writable one is refused.
+    """
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        if not path.is_dir():
+            raise StartupError(f"compile cache {path}: not a directory")
+        if path.stat().st_mode & stat.S_IWOTH:
+            raise StartupError(f"compile cache {path}: writable by every user; JAX runs the "
+                               "executables it finds there, so only the service may write it")
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".trajgen-write-check-"):
+            pass
+    except OSError as exc:
+        raise StartupError(f"compile cache {path}: not writable "
+                           f"({exc.strerror or type(exc).__name__})") from exc
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.fspath(path))
+    # JAX caches only compiles slower than 1 s by default; a CPU compiles some buckets faster,
+    # and every bucket skipped is compiled again on each start.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def _bind_http(host: str, port: int) -> socket.socket:
+    """The REST listening socket, bound here (uvicorn would sys.exit on a failed bind)."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: rebind past TIME_WAIT
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise StartupError(f"REST cannot listen on {host}:{port}: "
+                           f"{exc.strerror or type(exc).__name__}") from exc
+    return sock
 
 
 class _Server(uvicorn.Server):
@@ -56,6 +103,8 @@ async def run_service(settings: Settings, planner: Planner, *, stop: asyncio.Eve
     """
     from trajgen.transports.rest import create_app
 
+    if settings.compile_cache_dir is not None:
+        prepare_compile_cache(settings.compile_cache_dir)
     config = settings.batcher.to_config()
     if config.max_batch_rows > planner.buckets[-1]:  # a batch must fit the largest compiled bucket
         config = dataclasses.replace(config, max_batch_rows=planner.buckets[-1])
@@ -63,16 +112,21 @@ async def run_service(settings: Settings, planner: Planner, *, stop: asyncio.Eve
     http = _Server(uvicorn.Config(create_app(settings, engine), host=settings.host,
                                   port=settings.http.port, log_level="warning", lifespan="off",
                                   access_log=False))
-    http_task = asyncio.create_task(http.serve())
+    http_socket = _bind_http(settings.host, settings.http.port)
     grpc_server = health = None
     grpc_port = None
     if grpc:
         from trajgen.transports.grpc_server import create_server
 
-        grpc_server, grpc_port = create_server(settings, engine)
+        try:
+            grpc_server, grpc_port = create_server(settings, engine)
+        except BaseException:
+            http_socket.close()  # never a half-started service holding one port
+            raise
         health = grpc_server.trajgen_health  # type: ignore[attr-defined]
         await health.serving(False)
         await grpc_server.start()
+    http_task = asyncio.create_task(http.serve(sockets=[http_socket]))
     try:
         while not http.started:
             if http_task.done():

@@ -54,6 +54,11 @@ class TrajectoryServiceStub:
                 request_serializer=trajgen_dot_v1_dot_trajgen__pb2.ComputeVjpRequest.SerializeToString,
                 response_deserializer=trajgen_dot_v1_dot_trajgen__pb2.ComputeVjpResponse.FromString,
                 _registered_method=True)
+        self.OptimizeGoals = channel.unary_unary(
+                '/trajgen.v1.TrajectoryService/OptimizeGoals',
+                request_serializer=trajgen_dot_v1_dot_trajgen__pb2.OptimizeGoalsRequest.SerializeToString,
+                response_deserializer=trajgen_dot_v1_dot_trajgen__pb2.OptimizeGoalsResponse.FromString,
+                _registered_method=True)
 
 
 class TrajectoryServiceServicer:
@@ -88,6 +93,14 @@ class TrajectoryServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def OptimizeGoals(self, request, context):
+        """Goal selection by gradient: a bounded number of Adam steps on candidate goals through the
+        differentiable planner, on a cost of their trajectories (REST POST /v1/goals:optimize).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_TrajectoryServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -110,6 +123,11 @@ def add_TrajectoryServiceServicer_to_server(servicer, server):
                     servicer.ComputeVjp,
                     request_deserializer=trajgen_dot_v1_dot_trajgen__pb2.ComputeVjpRequest.FromString,
                     response_serializer=trajgen_dot_v1_dot_trajgen__pb2.ComputeVjpResponse.SerializeToString,
+            ),
+            'OptimizeGoals': grpc.unary_unary_rpc_method_handler(
+                    servicer.OptimizeGoals,
+                    request_deserializer=trajgen_dot_v1_dot_trajgen__pb2.OptimizeGoalsRequest.FromString,
+                    response_serializer=trajgen_dot_v1_dot_trajgen__pb2.OptimizeGoalsResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -220,6 +238,33 @@ class TrajectoryService:
             '/trajgen.v1.TrajectoryService/ComputeVjp',
             trajgen_dot_v1_dot_trajgen__pb2.ComputeVjpRequest.SerializeToString,
             trajgen_dot_v1_dot_trajgen__pb2.ComputeVjpResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def OptimizeGoals(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/trajgen.v1.TrajectoryService/OptimizeGoals',
+            trajgen_dot_v1_dot_trajgen__pb2.OptimizeGoalsRequest.SerializeToString,
+            trajgen_dot_v1_dot_trajgen__pb2.OptimizeGoalsResponse.FromString,
             options,
             channel_credentials,
             insecure,

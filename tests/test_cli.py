@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 
@@ -29,9 +30,14 @@ def test_every_subcommand_has_help():
         assert info.value.code == 0
 
 
-def test_unbuilt_subcommands_say_so_and_fail(capsys):
-    assert main(["bench"]) == 1
-    assert "not implemented yet" in capsys.readouterr().err
+def test_bench_times_the_planner_on_set_p(capsys):
+    assert main(["bench", "--repeats", "3", "--num-samples", "8", "--json"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["goals"] == 500 and figures["bucket"] == 512 and figures["repeats"] == 3
+    assert 0 < figures["best_ms"] <= figures["median_ms"] <= figures["p90_ms"]
+    assert figures["hz"] == pytest.approx(1e3 / figures["median_ms"])
+    assert main(["bench", "--num-samples", "1"]) == 2
+    assert "num_samples" in capsys.readouterr().err
 
 
 def test_serve_help_names_its_flags(capsys):

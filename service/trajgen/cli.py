@@ -8,9 +8,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from trajgen.errors import InvalidRequest, TrajgenError
-from trajgen.limits import SOLVER_MAX_ITERATIONS, SOLVER_TOLERANCE
+from trajgen.limits import DEFAULT_NUM_SAMPLES, SOLVER_MAX_ITERATIONS, SOLVER_TOLERANCE
 
 # Exit statuses: 0 success, 1 a failure while running, 2 bad input or usage (argparse uses 2 too).
+EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2
 
@@ -211,13 +212,28 @@ def _drain_summary(engine) -> str:
             "requests dropped")
 
 
-def _not_yet(issue: int, what: str):
-    def run(args: argparse.Namespace) -> int:
-        print(f"trajgen {args.command}: not implemented yet ({what}; tracked in issue #{issue})",
-              file=sys.stderr)
-        return EXIT_FAILURE
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import json
 
-    return run
+    from trajgen.engine.benchmark import planner_throughput
+    from trajgen.engine.planner import Planner, Variant
+    from trajgen.offline.evaluate import set_p
+
+    planner = Planner.load(args.model)
+    variant = Variant(num_samples=args.num_samples, jacobians=args.jacobians,
+                      refine_steps=args.refine_steps)
+    variant.check()
+    result = planner_throughput(planner, set_p(), variant, repeats=args.repeats)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return EXIT_OK
+    print(f"set P, {result['goals']} goals (bucket {result['bucket']}), {args.num_samples} states, "
+          f"jacobians {args.jacobians}, refine_steps {args.refine_steps}; {result['device']}")
+    print(f"  median {result['median_ms']:.3f} ms = {result['hz']:,.0f} calls/s = "
+          f"{result['goals_per_s']:,.0f} goals/s (best {result['best_ms']:.3f} ms, p90 "
+          f"{result['p90_ms']:.3f} ms, {result['repeats']} calls); first call "
+          f"{result['compile_s']:.2f} s (compilation)")
+    return EXIT_OK
 
 
 def _add_solver_options(parser: argparse.ArgumentParser) -> None:
@@ -231,6 +247,7 @@ def _add_solver_options(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from trajgen import __version__
     from trajgen.offline.grid import PAPER_GRID_SPEC
+    from trajgen.engine.benchmark import DEFAULT_REPEATS
     from trajgen.offline.lut import DEFAULT_CHUNK_SIZE
 
     parser = argparse.ArgumentParser(
@@ -345,9 +362,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of set W (default %(default)s)")
     p.set_defaults(run=_cmd_evaluate)
 
-    p = sub.add_parser("bench", help="run the benchmarks in bench/",
-                       description="Run a benchmark and write its figures to docs/benchmarks.md.")
-    p.set_defaults(run=_not_yet(4, "benchmarks from the CLI; run `make bench` meanwhile"))
+    p = sub.add_parser(
+        "bench", help="time the planner on this machine (the paper's benchmark)",
+        description="Time the compiled planner on the paper's set P (500 goals, fresh noise per "
+                    "call) on this machine's default JAX device. The full benchmarks, side by "
+                    "side with their baselines, are the scripts in bench/ of the repository.")
+    p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    p.add_argument("--num-samples", type=int, default=DEFAULT_NUM_SAMPLES,
+                   help="states per trajectory (default %(default)s)")
+    p.add_argument("--jacobians", action="store_true", help="also compute Jacobians")
+    p.add_argument("--refine-steps", type=int, default=0, help="Newton steps after the network")
+    p.add_argument("--repeats", type=int, default=DEFAULT_REPEATS,
+                   help="timed calls (default %(default)s)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(run=_cmd_bench)
     return parser
 
 

@@ -44,6 +44,8 @@ SOLVER_MAX_ITERATIONS = 30
 SERVING_TOLERANCE = 1e-3
 # Per-request limits of the planner (and so of both transports).
 MAX_NUM_SAMPLES = 1000
+# States per trajectory when a request does not say.
+DEFAULT_NUM_SAMPLES = 100
 MAX_REFINE_STEPS = 10
 # Row counts the planner compiles for (ahead of time at start-up); larger requests are split.
 BUCKET_SIZES: tuple[int, ...] = (1, 8, 64, 512, 4096)

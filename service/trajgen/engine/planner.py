@@ -26,6 +26,7 @@ from trajgen.engine.controls import SpeedProfile, columns_for, kind_of, widen
 from trajgen.errors import InvalidRequest
 from trajgen.limits import (
     BUCKET_SIZES,
+    DEFAULT_NUM_SAMPLES,
     DEFAULT_VEHICLE,
     GOAL_COLUMNS,
     PROFILE_COLUMNS,
@@ -55,7 +56,7 @@ class Variant:
         and the dynamic limits are not part of the variant: they travel with the rows.
     """
 
-    num_samples: int = 100
+    num_samples: int = DEFAULT_NUM_SAMPLES
     jacobians: bool = False
     refine_steps: int = 0
     vehicle: VehicleProfile = DEFAULT_VEHICLE
@@ -399,7 +400,7 @@ class Planner:
                     if variant in self._fns:
                         self._warm.add((variant, size))
 
-    def generate(self, goals: object, num_samples: int = 100, jacobians: bool = False,
+    def generate(self, goals: object, num_samples: int = DEFAULT_NUM_SAMPLES, jacobians: bool = False,
                  refine_steps: int = 0, vehicle: VehicleProfile | None = None, *,
                  speed_profile: SpeedProfile | None = None,
                  max_steering_rate: float | None = None,

@@ -105,7 +105,7 @@ class _Options(BaseModel):
 class GenerateRequest(_Options):
     """POST /v1/trajectories:generate and gRPC Generate."""
 
-    num_samples: int = Field(100, ge=0, le=limits.MAX_NUM_SAMPLES,
+    num_samples: int = Field(limits.DEFAULT_NUM_SAMPLES, ge=0, le=limits.MAX_NUM_SAMPLES,
                              description="states per trajectory: 0 (none) or 2 to "
                                          f"{limits.MAX_NUM_SAMPLES}")
     jacobians: bool = Field(False, description="also return d(params, states)/d(goal)")
@@ -434,7 +434,9 @@ class OptimizeResponse(BaseModel):
     best_index: int = Field(description="the goal with the lowest final cost")
     steps: int = Field(description="gradient steps taken")
     stopped: Literal["steps", "time_budget", "cancelled"] = Field(
-        description="why the loop ended: all steps done, or the time budget")
+        description="why the loop ended: all steps done, or the time budget ran out "
+                    "('cancelled' only in-process, when the caller stops the loop; over the "
+                    "API a passed deadline is a 504 / DEADLINE_EXCEEDED instead)")
     elapsed_ms: float = Field(description="time of the steps, ms (compilation excluded)")
     compile_ms: float = Field(description="compilation on first use of this shape, ms (else 0)")
 

@@ -16,14 +16,72 @@ def model_ref_message(model: dict[str, str]) -> pb.ModelRef:
     return pb.ModelRef(name=model["name"], version=model["version"])
 
 
+def _varint(value: int) -> bytes:
+    """Protobuf base-128 varint of a non-negative int."""
+    out = bytearray()
+    while True:
+        byte, value = value & 0x7F, value >> 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def _fixed32_fields(values: np.ndarray) -> np.ndarray:
+    """`(n, k)` floats -> `(n, 5 k)` bytes of fields 1..k of wire type fixed32 (a float each)."""
+    n, k = values.shape
+    out = np.empty((n, k, 5), np.uint8)
+    out[:, :, 0] = [(field << 3) | 5 for field in range(1, k + 1)]
+    out[:, :, 1:] = np.ascontiguousarray(values, "<f4").view(np.uint8).reshape(n, k, 4)
+    return out.reshape(n, 5 * k)
+
+
+def _length_delimited(field: int, body: np.ndarray) -> np.ndarray:
+    """`(n, L)` message bodies -> `(n, L')` bytes of field `field` holding them (wire type 2)."""
+    head = np.frombuffer(bytes([(field << 3) | 2]) + _varint(body.shape[1]), np.uint8)
+    return np.concatenate([np.broadcast_to(head, (body.shape[0], head.size)), body], axis=1)
+
+
+def _trajectories_wire(plan: Any, with_states: bool) -> bytes:
+    """GenerateResponse.trajectories (field 2) of a plain plan as wire bytes, built with numpy.
+
+    The message-by-message encoder costs about 10 us per trajectory in Python, as much as
+    planning it; every Trajectory of a plan without Jacobians or a profile has the same length
+    (S fixed per request), so its bytes are columns of one `(n, L)` array. Parsed, they are the
+    same message `encode_plan`'s generic path builds (tests/transports check it).
+    """
+    n = plan.params.shape[0]
+    flags = np.stack([plan.in_domain, plan.feasible, plan.converged], axis=1).astype(np.uint8)
+    bools = np.empty((n, 3, 2), np.uint8)
+    bools[:, :, 0] = [(4 << 3), (5 << 3), (6 << 3)]  # fields 4-6, wire type varint
+    bools[:, :, 1] = flags
+    parts = [_length_delimited(1, _fixed32_fields(plan.params))]
+    if with_states:
+        columns = np.ascontiguousarray(plan.states.transpose(0, 2, 1), "<f4")  # (n, 5, S)
+        packed = [_length_delimited(k + 1, columns[:, k].view(np.uint8)) for k in range(5)]
+        parts.append(_length_delimited(2, np.concatenate(packed, axis=1)))
+    parts += [_length_delimited(3, _fixed32_fields(plan.endpoint_error)), bools.reshape(n, 6)]
+    return _length_delimited(2, np.concatenate(parts, axis=1)).tobytes()
+
+
 def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, *,
-                states_bytes: bool = False) -> pb.GenerateResponse:
+                states_bytes: bool = False, generic: bool = False) -> pb.GenerateResponse:
     """Plan arrays -> GenerateResponse: states as packed float32 columns per trajectory, or with
     `states_bytes` as one little-endian float32 `(n, S, 5)` bytes field.
 
-    Arrays go in as Python lists (`tolist()` once per array): protobuf iterating numpy scalars
-    one by one is about ten times slower.
+    A plan without Jacobians or a profile is encoded by `_trajectories_wire` (unless `generic`);
+    otherwise arrays go in as Python lists (`tolist()` once per array): protobuf iterating numpy
+    scalars one by one is about ten times slower.
     """
+    if not generic and plan.jacobian_params is None and plan.controls is None:
+        num_samples = 0 if plan.states is None else plan.states.shape[1]
+        response = pb.GenerateResponse(
+            model=model_ref_message(model), request_id=request_id,
+            timing=pb.Timing(queue_ms=timing.queue_ms, compute_ms=timing.compute_ms,
+                             batch_rows=int(timing.batch_rows)), num_samples=num_samples)
+        if states_bytes and num_samples:
+            response.states_float32_le = np.ascontiguousarray(plan.states, "<f4").tobytes()
+        response.MergeFromString(_trajectories_wire(plan, num_samples > 0 and not states_bytes))
+        return response
     n = plan.params.shape[0]
     num_samples = 0 if plan.states is None else plan.states.shape[1]
     has_states = num_samples > 0 and not states_bytes

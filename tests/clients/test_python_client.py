@@ -321,30 +321,38 @@ class RestStub(_Stub):
 
 
 class GrpcStub(_Stub):
-    """A loopback gRPC server for TrajectoryService/Generate (raw bytes): canned statuses with
-    trajgen-field / retry-after-ms trailing metadata, then a proxy to the real service."""
+    """A loopback gRPC server for TrajectoryService/Generate and OptimizeGoals (raw bytes): canned
+    statuses with trajgen-field / retry-after-ms trailing metadata, then a proxy to the real
+    service."""
 
-    METHOD = "/trajgen.v1.TrajectoryService/Generate"
+    SERVICE = "trajgen.v1.TrajectoryService"
+    REQUESTS = {"Generate": pb.GenerateRequest, "OptimizeGoals": pb.OptimizeGoalsRequest}
 
     def __init__(self, upstream: str, script: Iterable[Reply]) -> None:
         super().__init__(script)
         self.server = grpc.server(ThreadPoolExecutor(4))
-        handler = grpc.method_handlers_generic_handler("trajgen.v1.TrajectoryService", {
-            "Generate": grpc.unary_unary_rpc_method_handler(self._generate)})
+        handler = grpc.method_handlers_generic_handler(self.SERVICE, {
+            name: grpc.unary_unary_rpc_method_handler(self._proxy(name))
+            for name in self.REQUESTS})
         self.server.add_generic_rpc_handlers((handler,))
         self.address = f"127.0.0.1:{self.server.add_insecure_port('127.0.0.1:0')}"
         self.server.start()
         self.upstream = grpc.insecure_channel(upstream)
 
-    def _generate(self, request: bytes, context: grpc.ServicerContext) -> bytes:
-        message = pb.GenerateRequest.FromString(request)
+    def _proxy(self, name: str) -> Callable[[bytes, grpc.ServicerContext], bytes]:
+        method, request_type = f"/{self.SERVICE}/{name}", self.REQUESTS[name]
+        return lambda request, context: self._answer(method, request_type, request, context)
+
+    def _answer(self, method: str, request_type: Any, request: bytes,
+                context: grpc.ServicerContext) -> bytes:
+        message = request_type.FromString(request)
         reply = self._arrive(message.timeout_ms if message.HasField("timeout_ms") else None,
                              context.time_remaining())
         time.sleep(reply.delay_s)
         if reply.error is None:
             auth = [(k, v) for k, v in context.invocation_metadata() if k == "authorization"]
             try:
-                return self.upstream.unary_unary(self.METHOD)(
+                return self.upstream.unary_unary(method)(
                     request, timeout=max(0.01, context.time_remaining() or 30), metadata=auth)
             except grpc.RpcError as exc:
                 context.abort(exc.code(), exc.details())

@@ -23,14 +23,25 @@ from trajgen_client._grpc import AsyncGrpcClient as AsyncGrpcClient
 from trajgen_client._grpc import GrpcClient as GrpcClient
 from trajgen_client._rest import AsyncRestClient as AsyncRestClient
 from trajgen_client._rest import RestClient as RestClient
+from trajgen_client._types import PROFILE_LIMITS as PROFILE_LIMITS
+from trajgen_client._types import Cost as Cost
+from trajgen_client._types import CostTerms as CostTerms
 from trajgen_client._types import GenerateResult as GenerateResult
 from trajgen_client._types import ModelRef as ModelRef
+from trajgen_client._types import ObstacleCost as ObstacleCost
+from trajgen_client._types import OptimizeResult as OptimizeResult
+from trajgen_client._types import PreferredGoalCost as PreferredGoalCost
+from trajgen_client._types import SmoothnessCost as SmoothnessCost
+from trajgen_client._types import SpeedProfile as SpeedProfile
 from trajgen_client._types import Timing as Timing
+from trajgen_client._types import TrackingCost as TrackingCost
 from trajgen_client._types import Vehicle as Vehicle
 
 __all__ = [
-    "DEFAULT_RETRY", "DEFAULT_TIMEOUT_S", "AsyncClient", "AsyncGrpcClient", "AsyncRestClient",
-    "DeadlineExceeded", "GenerateResult", "GrpcClient", "InvalidRequest", "ModelRef",
-    "Overloaded", "PayloadTooLarge", "RestClient", "RetryPolicy", "ServerError", "SyncClient",
-    "Timing", "TrajgenClientError", "Unauthenticated", "Unavailable", "Vehicle", "__version__",
+    "DEFAULT_RETRY", "DEFAULT_TIMEOUT_S", "PROFILE_LIMITS", "AsyncClient", "AsyncGrpcClient",
+    "AsyncRestClient", "Cost", "CostTerms", "DeadlineExceeded", "GenerateResult", "GrpcClient",
+    "InvalidRequest", "ModelRef", "ObstacleCost", "OptimizeResult", "Overloaded",
+    "PayloadTooLarge", "PreferredGoalCost", "RestClient", "RetryPolicy", "ServerError",
+    "SmoothnessCost", "SpeedProfile", "SyncClient", "Timing", "TrackingCost",
+    "TrajgenClientError", "Unauthenticated", "Unavailable", "Vehicle", "__version__",
 ]

@@ -191,12 +191,7 @@ plain `Planner.generate` of the same {GOALS} goals as the baseline, in the same 
 {chr(10).join(table)}
 """
     if not args.no_doc:
-        saved = bench_solver.SECTION
-        try:
-            bench_solver.SECTION = SECTION
-            bench_solver.write_section(section)
-        finally:
-            bench_solver.SECTION = saved
+        bench_solver.write_section(section)
         print(f"updated {bench_solver.DOC}")
     return 0
 

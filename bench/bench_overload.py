@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import platform
 import sys
 import time
@@ -89,7 +90,7 @@ def _table(rows: list[dict]) -> str:
 
 def _machine() -> str:
     return (f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {platform.node() or 'host'}: "
-            f"{__import__('os').cpu_count()} cores, Python {platform.python_version()}")
+            f"{os.cpu_count()} cores, Python {platform.python_version()}")
 
 
 def _overload(args) -> str:
@@ -101,7 +102,9 @@ def _overload(args) -> str:
             print(_table(rows[-3:]), file=sys.stderr)
     finally:
         drain = server.stop()
-    return (f"Measured {_machine()}; `trajgen serve` defaults, {args.goals} goals per request, "
+    tuned = " ".join(f"{k}={v}" for k, v in sorted(os.environ.items()) if k.startswith("TRAJGEN_"))
+    return (f"Measured {_machine()}; `trajgen serve` {tuned or 'defaults'} "
+            f"{' '.join(args.serve_args)}, {args.goals} goals per request, "
             f"100 states, deadline {args.deadline_ms:g} ms, {args.seconds:g} s per phase.\n"
             f"Server at the end: `{drain.strip()}`.\n\n" + _table(rows))
 
@@ -161,15 +164,20 @@ def main() -> None:
     parser.add_argument("--factor", type=float, default=2.0, help="x capacity (default 2)")
     parser.add_argument("--workers", type=int, default=32, help="closed-loop callers (32)")
     parser.add_argument("--write-docs", action="store_true", help="update docs/reliability.md")
+    parser.add_argument("--section", default="bench_overload",
+                        help="docs section to replace (default bench_overload)")
     parser.add_argument("--scenarios-from", type=Path, metavar="FILE",
                         help="render the reliability tests' figures instead of running")
     parser.add_argument("serve_args", nargs="*", help="extra `trajgen serve` flags (after --)")
     args = parser.parse_args()
     if args.scenarios_from:
+        first = json.loads(args.scenarios_from.read_text().splitlines()[0])["at"]
         text, section = _scenarios(args.scenarios_from), "scenarios"
-        text = f"Recorded {_machine()} by the test run.\n\n" + text
+        text = (f"Recorded by one run of `tests/reliability` starting {first} on "
+                f"{platform.node() or 'this host'} ({os.cpu_count()} cores, Python "
+                f"{platform.python_version()}).\n\n" + text)
     else:
-        text, section = _overload(args), "bench_overload"
+        text, section = _overload(args), args.section
     print(text)
     if args.write_docs:
         load.update_section(DOC, section, text)

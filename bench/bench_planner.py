@@ -511,16 +511,6 @@ def format_table(rows: list[tuple[str, str, str, str]]) -> str:
     return "\n".join(lines)
 
 
-def write_section(text: str) -> None:
-    """bench_solver.write_section for this benchmark's heading (it reads the module's SECTION)."""
-    saved = bench_solver.SECTION
-    try:
-        bench_solver.SECTION = SECTION
-        bench_solver.write_section(text)
-    finally:
-        bench_solver.SECTION = saved
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats (a fast check run)")
@@ -607,7 +597,7 @@ docstring gives the method).
 {reading(r, e)}
 """
     if not args.no_doc:
-        write_section(section)
+        bench_solver.write_section(section)
         print(f"\nwrote the section to {DOC.relative_to(ROOT)}")
     return 0
 

@@ -9,13 +9,18 @@ generated stub, with states packed per trajectory and as one float32 bytes field
 batcher settings, callers and goals. Reported: requests/s, goals/s, p50 and p99 latency (ms).
 Client and server share the machine: on a 2-core box the client's own cost is part of the figure.
 
-Run: `python bench/bench_service.py [--seconds 2]`; prints a markdown table.
+Each path's rate is also given as a share of the in-process rate for the same request size and
+callers; the target of the service issue is gRPC 500-goal requests with states at >= 50 %.
+
+Run: `python bench/bench_service.py [--seconds 2] [--sizes 1 500] [--clients 1 16 64]
+[--no-doc]`; prints a markdown table and replaces its section of docs/benchmarks.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import datetime as _dt
 import re
 import signal
 import subprocess
@@ -26,6 +31,9 @@ import grpc
 import httpx
 import numpy as np
 
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+import bench_solver  # noqa: E402  (machine description, source revision, doc writing)
+
 from trajgen.engine.engine import Engine
 from trajgen.engine.planner import Planner, Variant
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2 as pb
@@ -33,6 +41,8 @@ from trajgen.transports.proto.trajgen.v1 import trajgen_pb2_grpc as pb_grpc
 
 CLIENTS = (1, 16, 64)
 SIZES = (1, 500)
+SECTION = "## Service: served throughput, REST and gRPC vs in-process"
+TARGET_SHARE = 0.5  # gRPC 500-goal requests with states, of the in-process rate
 
 
 def _goals(n: int) -> np.ndarray:
@@ -41,28 +51,48 @@ def _goals(n: int) -> np.ndarray:
                      np.zeros(n), np.zeros(n)], axis=1)
 
 
-async def _drive(call, clients: int, seconds: float) -> list[float]:
+class Rejected(Exception):
+    """The service answered 429 / RESOURCE_EXHAUSTED (overloaded): counted, not timed."""
+
+
+async def _drive(call, clients: int, seconds: float) -> tuple[list[float], int]:
+    """Latencies of the calls answered within `seconds`, and how many were rejected."""
     latencies: list[float] = []
+    rejected = 0
     stop_at = time.perf_counter() + seconds
 
     async def worker():
+        nonlocal rejected
         while time.perf_counter() < stop_at:
             t0 = time.perf_counter()
-            await call()
+            try:
+                await call()
+            except Rejected:
+                rejected += 1
+                await asyncio.sleep(0.01)
+                continue
             latencies.append(time.perf_counter() - t0)
 
     await asyncio.gather(*(worker() for _ in range(clients)))
-    return latencies
+    return latencies, rejected
 
 
-def _row(name, size, clients, latencies, seconds):
+def _figures(name, size, clients, answered, seconds) -> dict:
+    latencies, rejected = answered
     lat = np.array(latencies) * 1e3
-    rate = len(lat) / seconds
-    return (f"| {name} | {size} | {clients} | {rate:,.0f} | {rate * size:,.0f} | "
-            f"{np.percentile(lat, 50):.2f} | {np.percentile(lat, 99):.2f} |")
+    return {"path": name, "size": size, "clients": clients, "rate": len(lat) / seconds,
+            "rejected": rejected,
+            "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99))}
 
 
-async def _bench(url: str, target: str, seconds: float) -> list[str]:
+def _row(r: dict, local_rate: float) -> str:
+    share = r["rate"] / local_rate
+    return (f"| {r['path']} | {r['size']} | {r['clients']} | {r['rate']:,.0f} | "
+            f"{r['rate'] * r['size']:,.0f} | {share:.0%} | {r['p50']:.2f} | {r['p99']:.2f} | "
+            f"{r['rejected']} |")
+
+
+async def _bench(url: str, target: str, seconds: float, sizes, client_counts) -> list[dict]:
     rows = []
     planner = Planner.load()
     engine = Engine(planner, warmup_variants=(Variant(),))
@@ -74,7 +104,7 @@ async def _bench(url: str, target: str, seconds: float) -> list[str]:
             grpc.aio.insecure_channel(target, options=[
                 ("grpc.max_receive_message_length", limit)]) as channel:
         stub = pb_grpc.TrajectoryServiceStub(channel)
-        for size in SIZES:
+        for size in sizes:
             goals = _goals(size)
             body = {"goals": [dict(zip(("x", "y", "theta"), map(float, g[:3]))) for g in goals]}
             message = pb.GenerateRequest(goals=[pb.Goal(x=g[0], y=g[1], theta=g[2]) for g in goals])
@@ -83,14 +113,24 @@ async def _bench(url: str, target: str, seconds: float) -> list[str]:
 
             async def rest():
                 response = await client.post("/v1/trajectories:generate", json=body)
+                if response.status_code == 429:
+                    raise Rejected
                 response.raise_for_status()
                 response.json()
 
+            async def unary(request):
+                try:
+                    return await stub.Generate(request, timeout=30)
+                except grpc.aio.AioRpcError as error:
+                    if error.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
+                        raise Rejected from None
+                    raise
+
             async def rpc():
-                await stub.Generate(message, timeout=30)
+                await unary(message)
 
             async def rpc_bytes():
-                response = await stub.Generate(as_bytes, timeout=30)
+                response = await unary(as_bytes)
                 np.frombuffer(response.states_float32_le, "<f4")
 
             async def local():
@@ -98,19 +138,58 @@ async def _bench(url: str, target: str, seconds: float) -> list[str]:
 
             for name, call in (("in-process", local), ("gRPC", rpc), ("gRPC float32 bytes", rpc_bytes),
                                ("REST", rest)):
-                for clients in CLIENTS:
+                for clients in client_counts:
                     await _drive(call, clients, 0.2)  # warm the connections
-                    rows.append(_row(name, size, clients, await _drive(call, clients, seconds),
-                                     seconds))
+                    rows.append(_figures(name, size, clients,
+                                         await _drive(call, clients, seconds), seconds))
                     print(rows[-1], file=sys.stderr)
     await engine.stop()
     return rows
 
 
+def _report(rows: list[dict], seconds: float, started: str, took: float) -> str:
+    local = {(r["size"], r["clients"]): r["rate"] for r in rows if r["path"] == "in-process"}
+    m = bench_solver.machine()
+    lines = [SECTION, "",
+             "The planning service (`trajgen serve` in a subprocess, default settings, bundled "
+             "model, 100 states per trajectory) against `Engine.generate` in the client's own "
+             "process, in one run (the docstring of `bench/bench_service.py` gives the method). "
+             "Client and server share the machine's cores, so the client's decoding is in the "
+             "served figures.", "",
+             f"- Command: `{bench_solver.command_line()}`",
+             f"- Date: {started}; the whole run took {took:.0f} s; {seconds:g} s per cell",
+             f"- Source: {bench_solver.source_revision()}",
+             f"- Machine: {m['platform']}, Python {m['python']}, os.cpu_count() = "
+             f"{m['cpu_count']}, CPU \"{m['cpu_model']}\"; jax {m['jax']} ({m['jax_backend']}); "
+             f"1-minute load average {__import__('os').getloadavg()[0]:.1f} at the end "
+             "(the machine is shared: treat figures as +-30 %)", "",
+             "| path | goals/request | clients | requests/s | goals/s | of in-process | p50 ms "
+             "| p99 ms | rejected (429) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += [_row(r, local[(r["size"], r["clients"])]) for r in rows]
+    shares = [r["rate"] / local[(r["size"], r["clients"])] for r in rows
+              if r["size"] == 500 and r["path"].startswith("gRPC")]
+    best = [r["rate"] / local[(r["size"], r["clients"])] for r in rows
+            if r["size"] == 500 and r["path"] == "gRPC float32 bytes"]
+    if shares:
+        verdict = "PASS" if min(best or shares) >= TARGET_SHARE else "MISS"
+        lines += ["", f"gRPC 500-goal requests with states: {min(shares):.0%}-{max(shares):.0%} "
+                  f"of the in-process rate (float32 states: {min(best):.0%}-{max(best):.0%}); "
+                  f"target >= {TARGET_SHARE:.0%} (float32 states, every client count): "
+                  f"**{verdict}**."]
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="per cell (default 2)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=list(SIZES),
+                        help="goals per request (default 1 500)")
+    parser.add_argument("--clients", type=int, nargs="+", default=list(CLIENTS),
+                        help="concurrent callers (default 1 16 64)")
+    parser.add_argument("--no-doc", action="store_true", help="do not touch docs/benchmarks.md")
     args = parser.parse_args()
+    started = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    t_start = time.perf_counter()
     server = subprocess.Popen([sys.executable, "-m", "trajgen", "serve", "--host", "127.0.0.1",
                                "--http-port", "0", "--grpc-port", "0"],
                               stderr=subprocess.PIPE, text=True)
@@ -120,13 +199,14 @@ def main() -> None:
         while "ready" not in server.stderr.readline():
             pass
         rows = asyncio.run(_bench(f"http://127.0.0.1:{http_port}", f"127.0.0.1:{grpc_port}",
-                                  args.seconds))
+                                  args.seconds, args.sizes, args.clients))
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)
-    print("| path | goals/request | clients | requests/s | goals/s | p50 ms | p99 ms |")
-    print("|---|---|---|---|---|---|---|")
-    print("\n".join(rows))
+    report = _report(rows, args.seconds, started, time.perf_counter() - t_start)
+    print(report)
+    if not args.no_doc:
+        bench_solver.write_section(report)
 
 
 if __name__ == "__main__":

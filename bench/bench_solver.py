@@ -378,11 +378,13 @@ def source_revision() -> str:
 
 
 def write_section(text: str) -> None:
+    """Replace (or append) the section of docs/benchmarks.md whose heading is text's first line."""
+    heading = text.splitlines()[0].strip()
     DOC.parent.mkdir(parents=True, exist_ok=True)
     old = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
     lines = old.splitlines()
     try:
-        start = next(i for i, line in enumerate(lines) if line.strip() == SECTION)
+        start = next(i for i, line in enumerate(lines) if line.strip() == heading)
     except StopIteration:
         new = old.rstrip("\n") + "\n\n" + text.rstrip("\n") + "\n"
     else:

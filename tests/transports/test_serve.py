@@ -70,3 +70,17 @@ def test_sigterm_drains_accepted_requests_and_exits_0():
         if process.poll() is None:
             process.kill()
             process.wait()
+
+
+def test_the_rest_socket_sends_without_nagle_delay():
+    # uvicorn leaves Nagle on for a socket handed to it: every keep-alive response written as
+    # head + body would wait 40 ms for the client's delayed ACK. Accepted sockets inherit this.
+    import socket
+
+    from trajgen.transports.service import _bind_http
+
+    sock = _bind_http("127.0.0.1", 0)
+    try:
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+    finally:
+        sock.close()

@@ -69,6 +69,9 @@ def _bind_http(host: str, port: int) -> socket.socket:
     """The REST listening socket, bound here (uvicorn would sys.exit on a failed bind)."""
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: rebind past TIME_WAIT
+    # Accepted connections inherit it: uvicorn serving a socket given to it leaves Nagle on, and
+    # a response written as head + body then waits for the client's delayed ACK (40 ms).
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     try:
         sock.bind((host, port))
     except OSError as exc:

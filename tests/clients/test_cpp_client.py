@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trajgen.engine.planner import Planner
 
-from tests.transports.harness import TEST_BUCKETS, TEST_VARIANT, ServiceThread, make_settings
+from tests.transports.harness import TEST_VARIANT, ServiceThread, make_settings
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -62,19 +61,6 @@ def binary() -> Path:
     build = _run(["cmake", "--build", str(BUILD), "-j2"], timeout=580)
     assert build.returncode == 0, f"cmake build failed:\n{build.stdout}\n{build.stderr}"
     return BUILD / "trajgen_client"
-
-
-@pytest.fixture(scope="module")
-def planner():
-    return Planner.load(buckets=TEST_BUCKETS)
-
-
-@pytest.fixture(scope="module")
-def service(planner):
-    running = ServiceThread(make_settings(), planner).start()
-    running.wait_ready()
-    yield running
-    running.stop()
 
 
 def _client(binary, target, *args, token=None):

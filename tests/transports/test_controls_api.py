@@ -12,12 +12,10 @@ import pytest
 
 from trajgen.engine import optimize as opt
 from trajgen.engine.controls import SpeedProfile
-from trajgen.engine.planner import Planner
 from trajgen.transports.errors import PROBLEM_CONTENT_TYPE
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2 as pb
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2_grpc as pb_grpc
 
-from .harness import TEST_BUCKETS, ServiceThread, make_settings
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -59,19 +57,6 @@ def _goals_json(goals=GOALS):
 
 def _goals_pb(goals=GOALS):
     return [pb.Goal(**dict(zip(NAMES, map(float, g)))) for g in goals]
-
-
-@pytest.fixture(scope="module")
-def planner():
-    return Planner.load(buckets=TEST_BUCKETS)
-
-
-@pytest.fixture(scope="module")
-def service(planner):
-    running = ServiceThread(make_settings(), planner).start()
-    running.wait_ready()
-    yield running
-    running.stop()
 
 
 def _grpc(service, method, request):

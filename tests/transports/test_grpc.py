@@ -13,7 +13,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from trajgen.engine.planner import Planner, Variant
+from trajgen.engine.planner import Variant
 from trajgen.transports.proto import generate as proto_generate
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2 as pb
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2_grpc as pb_grpc
@@ -29,19 +29,6 @@ GOALS = np.array([[5.0, 1.0, 0.2, 0.0, 0.0], [3.0, -2.0, -0.5, 0.3, 0.1],
 
 def _goals(goals=GOALS):
     return [pb.Goal(x=g[0], y=g[1], theta=g[2], kappa0=g[3], kappa_f=g[4]) for g in goals]
-
-
-@pytest.fixture(scope="module")
-def planner():
-    return Planner.load(buckets=TEST_BUCKETS)
-
-
-@pytest.fixture(scope="module")
-def service(planner):
-    running = ServiceThread(make_settings(), planner).start()
-    running.wait_ready()
-    yield running
-    running.stop()
 
 
 def _call(target, fn, *, token=None):

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 
 import httpx
 import numpy as np
 import pytest
 
-from trajgen.engine.planner import Planner, Variant
+from trajgen.engine.planner import Variant
 from trajgen.limits import MAX_GOALS_PER_REQUEST
 from trajgen.transports.errors import PROBLEM_CONTENT_TYPE
 
@@ -20,16 +21,15 @@ pytestmark = pytest.mark.timeout(120)
 TOKEN = "s3cret-token"
 GOALS = np.array([[5.0, 1.0, 0.2, 0.0, 0.0], [3.0, -2.0, -0.5, 0.3, 0.1],
                   [8.0, 0.5, 0.1, -0.2, 0.0]])
+# The first request of a variant waits while the service compiles it: seconds on a loaded CPU.
+CLIENT_TIMEOUT_S = 60.0
+_post = functools.partial(httpx.post, timeout=CLIENT_TIMEOUT_S)
+_get = functools.partial(httpx.get, timeout=CLIENT_TIMEOUT_S)
 
 
 def _body(goals=GOALS, **options):
     names = ("x", "y", "theta", "kappa0", "kappa_f")
     return {"goals": [dict(zip(names, map(float, g))) for g in goals], **options}
-
-
-@pytest.fixture(scope="module")
-def planner():
-    return Planner.load(buckets=TEST_BUCKETS)
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_generate_matches_the_planner(service, planner, options):
     # the planner first: it compiles the variant, which the server's engine then shares
     expected = planner.generate(GOALS, num_samples=8, jacobians=options.get("jacobians", False),
                                 refine_steps=options.get("refine_steps", 0))
-    response = httpx.post(service.url + "/v1/trajectories:generate", json=_body(**options))
+    response = _post(service.url + "/v1/trajectories:generate", json=_body(**options))
     assert response.status_code == 200, response.text
     data = response.json()
     assert len(data["trajectories"]) == len(GOALS)
@@ -104,8 +104,8 @@ def test_protobuf_response_option_carries_the_same_numbers(service):
 
     url = service.url + "/v1/trajectories:generate"
     body = _body(num_samples=8)
-    as_json = httpx.post(url, json=body).json()
-    response = httpx.post(url, json=body, headers={"accept": "application/x-protobuf"})
+    as_json = _post(url, json=body).json()
+    response = _post(url, json=body, headers={"accept": "application/x-protobuf"})
     assert response.status_code == 200
     assert response.headers["content-type"] == "application/x-protobuf"
     message = pb.GenerateResponse.FromString(response.content)
@@ -116,7 +116,7 @@ def test_protobuf_response_option_carries_the_same_numbers(service):
 
 
 def test_zero_samples_returns_no_states(service):
-    response = httpx.post(service.url + "/v1/trajectories:generate",
+    response = _post(service.url + "/v1/trajectories:generate",
                           json=_body(GOALS[:1, :3], num_samples=0))
     assert response.status_code == 200, response.text
     assert response.json()["trajectories"][0]["states"] is None
@@ -125,7 +125,7 @@ def test_zero_samples_returns_no_states(service):
 def test_vjp_matches_the_planner(service, planner):
     cot = np.random.default_rng(0).normal(size=(len(GOALS), 8, 4))
     expected = planner.vjp(GOALS, cot, refine_steps=1)  # compiles first (see above)
-    response = httpx.post(service.url + "/v1/trajectories:vjp",
+    response = _post(service.url + "/v1/trajectories:vjp",
                           json=_body(state_cotangents=cot.tolist(), refine_steps=1))
     assert response.status_code == 200, response.text
     np.testing.assert_allclose(response.json()["goal_gradients"], expected, rtol=1e-5, atol=1e-6)
@@ -163,11 +163,11 @@ BAD_INPUTS = [
 def test_bad_input_is_400_naming_the_field(service, body, field):
     url = service.url + "/v1/trajectories:generate"
     if isinstance(body, str):
-        response = httpx.post(url, content=body, headers={"content-type": "application/json"})
+        response = _post(url, content=body, headers={"content-type": "application/json"})
     else:
-        response = httpx.post(url, json=body)
+        response = _post(url, json=body)
     _assert_problem(response, 400, field)
-    assert httpx.post(url, json=_body(num_samples=8)).status_code == 200  # still serving
+    assert _post(url, json=_body(num_samples=8)).status_code == 200  # still serving
 
 
 @pytest.mark.parametrize("cot,field", [
@@ -179,7 +179,7 @@ def test_bad_input_is_400_naming_the_field(service, body, field):
 def test_bad_vjp_input_is_400_naming_the_field(service, cot, field):
     body = json.dumps(_body())[:-1] + ', "state_cotangents": ' + (
         '[[[NaN, 0, 0, 0], [0, 0, 0, 0]]]' if cot == 'NaN' else json.dumps(cot)) + "}"
-    response = httpx.post(service.url + "/v1/trajectories:vjp", content=body,
+    response = _post(service.url + "/v1/trajectories:vjp", content=body,
                           headers={"content-type": "application/json"})
     _assert_problem(response, 400, field)
 
@@ -187,7 +187,7 @@ def test_bad_vjp_input_is_400_naming_the_field(service, cot, field):
 def test_oversize_body_is_413(strict):
     auth = {"authorization": f"Bearer {TOKEN}"}
     big = _body(np.tile(GOALS, (200, 1)))  # ~ 30 kB > 20 kB
-    _assert_problem(httpx.post(strict.url + "/v1/trajectories:generate", json=big, headers=auth),
+    _assert_problem(_post(strict.url + "/v1/trajectories:generate", json=big, headers=auth),
                     413)
 
     def chunks():  # no Content-Length: counted while read
@@ -195,32 +195,32 @@ def test_oversize_body_is_413(strict):
         for i in range(0, len(data), 4096):
             yield data[i:i + 4096]
 
-    response = httpx.post(strict.url + "/v1/trajectories:generate", content=chunks(),
+    response = _post(strict.url + "/v1/trajectories:generate", content=chunks(),
                           headers={**auth, "content-type": "application/json"})
     _assert_problem(response, 413)
-    ok = httpx.post(strict.url + "/v1/trajectories:generate", json=_body(num_samples=8),
+    ok = _post(strict.url + "/v1/trajectories:generate", json=_body(num_samples=8),
                     headers=auth)
     assert ok.status_code == 200, ok.text
-    assert httpx.get(strict.url + "/v1/model", headers=auth).json()["limits"][
+    assert _get(strict.url + "/v1/model", headers=auth).json()["limits"][
         "max_body_bytes"] == 20_000
 
 
 def test_auth_on_requires_the_bearer_token(strict):
     url = strict.url + "/v1/trajectories:generate"
     body = _body(num_samples=8)
-    _assert_problem(httpx.post(url, json=body), 401)
-    _assert_problem(httpx.post(url, json=body, headers={"authorization": "Bearer wrong"}), 401)
-    _assert_problem(httpx.post(url, json=body, headers={"authorization": TOKEN}), 401)
-    _assert_problem(httpx.get(strict.url + "/v1/model"), 401)
-    assert httpx.post(url, json=body, headers={"authorization": f"Bearer {TOKEN}"}).status_code == 200
+    _assert_problem(_post(url, json=body), 401)
+    _assert_problem(_post(url, json=body, headers={"authorization": "Bearer wrong"}), 401)
+    _assert_problem(_post(url, json=body, headers={"authorization": TOKEN}), 401)
+    _assert_problem(_get(strict.url + "/v1/model"), 401)
+    assert _post(url, json=body, headers={"authorization": f"Bearer {TOKEN}"}).status_code == 200
     for path in ("/healthz", "/readyz", "/metrics"):
-        assert httpx.get(strict.url + path).status_code == 200, path
+        assert _get(strict.url + path).status_code == 200, path
 
 
 def test_auth_off_needs_no_token(service):
-    assert httpx.post(service.url + "/v1/trajectories:generate",
+    assert _post(service.url + "/v1/trajectories:generate",
                       json=_body(num_samples=8)).status_code == 200
-    assert httpx.get(service.url + "/v1/model").status_code == 200
+    assert _get(service.url + "/v1/model").status_code == 200
 
 
 def test_cors_is_off_by_default_and_follows_the_allowlist(service, strict):
@@ -237,11 +237,11 @@ def test_cors_is_off_by_default_and_follows_the_allowlist(service, strict):
 def test_request_past_its_deadline_is_504(service):
     # A variant not compiled yet takes about a second to compile (on the engine's compile
     # thread): the request's 50 ms pass while it waits for that, and it gets 504.
-    response = httpx.post(service.url + "/v1/trajectories:generate",
+    response = _post(service.url + "/v1/trajectories:generate",
                           json=_body(GOALS[:1], num_samples=5, timeout_ms=50), timeout=30)
     _assert_problem(response, 504)
     # still serving (behind the compile still running: a generous deadline)
-    ok = httpx.post(service.url + "/v1/trajectories:generate",
+    ok = _post(service.url + "/v1/trajectories:generate",
                     json=_body(num_samples=8, timeout_ms=30_000), timeout=30)
     assert ok.status_code == 200, ok.text
 
@@ -271,33 +271,33 @@ def test_readiness_is_503_until_warm_up_completes(planner):
     running = ServiceThread(make_settings(), planner, grpc=False,
                             warmup_variants=(Variant(num_samples=9),)).start()
     try:
-        assert httpx.get(running.url + "/readyz").status_code == 503
-        assert httpx.get(running.url + "/healthz").status_code == 200
-        _assert_problem(httpx.post(running.url + "/v1/trajectories:generate",
+        assert _get(running.url + "/readyz").status_code == 503
+        assert _get(running.url + "/healthz").status_code == 200
+        _assert_problem(_post(running.url + "/v1/trajectories:generate",
                                    json=_body(num_samples=8)), 503)
         running.wait_ready()
-        assert httpx.post(running.url + "/v1/trajectories:generate",
+        assert _post(running.url + "/v1/trajectories:generate",
                           json=_body(num_samples=9)).status_code == 200
     finally:
         running.stop()
 
 
 def test_model_metrics_docs(service):
-    model = httpx.get(service.url + "/v1/model").json()
+    model = _get(service.url + "/v1/model").json()
     assert model["limits"]["max_goals_per_request"] == MAX_GOALS_PER_REQUEST
     assert model["trained_domain"]["inputs"] == ["x", "y", "theta", "kappa0"]
     assert model["batching"]["bucket_sizes"] == list(TEST_BUCKETS)
     assert model["accuracy"]["validation_mse"] > 0
     assert len(model["model"]["version"]) == 12  # from the weights' SHA-256
-    metrics = httpx.get(service.url + "/metrics")
+    metrics = _get(service.url + "/metrics")
     assert metrics.status_code == 200
     assert 'trajgen_requests_total{outcome="ok"}' in metrics.text
-    spec = httpx.get(service.url + "/openapi.json").json()
+    spec = _get(service.url + "/openapi.json").json()
     assert "/v1/trajectories:generate" in spec["paths"]
     goal = spec["components"]["schemas"]["Goal"]["properties"]
     assert all(goal[k].get("description") for k in ("x", "y", "theta", "kappa0", "kappa_f"))
-    assert httpx.get(service.url + "/docs").status_code == 200
-    assert "trajgen dashboard" in httpx.get(service.url + "/").text
-    _assert_problem(httpx.get(service.url + "/v1/nothing"), 404)
-    _assert_problem(httpx.get(service.url + "/v1/trajectories:generate"), 405)
+    assert _get(service.url + "/docs").status_code == 200
+    assert "trajgen dashboard" in _get(service.url + "/").text
+    _assert_problem(_get(service.url + "/v1/nothing"), 404)
+    _assert_problem(_get(service.url + "/v1/trajectories:generate"), 405)
 

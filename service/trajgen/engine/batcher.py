@@ -774,6 +774,11 @@ class Batcher:
 
     # ---------------------------------------------------------------- stats
 
+    @property
+    def queued_rows(self) -> int:
+        """Goal rows waiting now (one read, no lock: for a gauge read at every scrape)."""
+        return self._queued_rows
+
     def stats(self) -> BatcherStats:
         """A consistent snapshot of queue depth, counters and health."""
         with self._cond:

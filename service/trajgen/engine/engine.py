@@ -71,6 +71,8 @@ class Engine:
         self.warmup_variants = warmup_variants
         self.metrics = metrics or EngineMetrics()
         self.batcher = Batcher(self._run_batch, config)
+        self.metrics.queue_rows.set_function(lambda: self.batcher.queued_rows)
+        self._ok = self.metrics.requests.labels("ok")
         # New variants compile here, one at a time, never on the batcher's device thread.
         self._compiler = ThreadPoolExecutor(max_workers=1, thread_name_prefix="trajgen-compile")
         self._compiling: dict[tuple[Variant, int], asyncio.Future[None]] = {}
@@ -155,7 +157,8 @@ class Engine:
             self.metrics.requests.labels("not_ready").inc()
             raise NotReady("the engine is not ready (warming up or draining)")
         try:
-            variant.check()
+            if not self.planner.is_warm(variant):  # a warm variant was checked when compiled
+                variant.check()
             if bool(variant.speed_profile) != (profile is not None):
                 raise InvalidRequest("a speed profile's kind and its numbers go together",
                                      field="speed_profile")
@@ -165,9 +168,7 @@ class Engine:
         except TrajgenError as exc:
             self.metrics.requests.labels(type(exc).__name__).inc()
             raise
-        finally:
-            self.metrics.queue_rows.set(self.batcher.stats().queued_rows)
-        self.metrics.requests.labels("ok").inc()
+        self._ok.inc()
         self.metrics.goals.inc(len(rows))
         self.metrics.queue_seconds.observe(result.queue_s)
         self.metrics.compute_seconds.observe(result.compute_s)

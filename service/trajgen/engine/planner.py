@@ -353,10 +353,12 @@ class Planner:
                                                              self.buckets),)
 
     def is_warm(self, variant: Variant, rows: int | None = None) -> bool:
-        """Running `variant` costs no compilation: for every bucket, or for `rows` rows."""
-        with self._lock:
-            return variant in self._fns and all((variant, size) in self._warm
-                                                for size in self._sizes(rows))
+        """Running `variant` costs no compilation: for every bucket, or for `rows` rows.
+
+        No lock: it runs for every request, and `_warm` is only ever replaced or added to.
+        """
+        warm = self._warm
+        return variant in self._fns and all((variant, size) in warm for size in self._sizes(rows))
 
     def run_bucket(self, rows: np.ndarray, variant: Variant) -> tuple[dict[str, np.ndarray], int]:
         """Plan up to the largest bucket of float32 rows, padded to their bucket.

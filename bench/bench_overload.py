@@ -32,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.reliability import load  # noqa: E402
+from tests.reliability import load
 
 DOC = ROOT / "docs" / "reliability.md"
 

@@ -328,7 +328,10 @@ class Phase:
         return [o for o in self.outcomes if o.code in ("200", "OK")]
 
     def rejected(self) -> list[Outcome]:
-        return [o for o in self.outcomes if o.code in ("429", "RESOURCE_EXHAUSTED")]
+        """Turned away unprocessed: 429, RESOURCE_EXHAUSTED, or UNAVAILABLE from an HTTP/2
+        stream the server refused (its limit of concurrent calls per connection)."""
+        return [o for o in self.outcomes if o.code in ("429", "RESOURCE_EXHAUSTED")
+                or (o.code == "UNAVAILABLE" and "RST_STREAM" in o.detail)]
 
     def server_errors(self) -> list[Outcome]:
         bad = {"INTERNAL", "UNKNOWN", "DATA_LOSS", "UNIMPLEMENTED"}

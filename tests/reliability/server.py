@@ -22,9 +22,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def main(argv: list[str]) -> None:
-    from tests.transports.harness import TEST_BUCKETS, TEST_VARIANT, make_settings
     from trajgen.engine.planner import Planner
     from trajgen.transports.service import run_service
+
+    from tests.transports.harness import TEST_BUCKETS, TEST_VARIANT, make_settings
 
     settings = make_settings(**json.loads(argv[0] if argv else "{}"))
     planner = Planner.load(buckets=TEST_BUCKETS)

@@ -28,7 +28,12 @@ from trajgen.errors import StartupError
 from trajgen.model.artifact import MODEL_FILE, WEIGHTS_FILE, bundled_model_dir
 from trajgen.transports.service import run_service
 
-from ..transports.harness import TEST_BUCKETS, TEST_VARIANT, ServiceThread, make_settings
+from ..transports.harness import (
+    TEST_BUCKETS,
+    TEST_VARIANT,
+    ServiceThread,
+    make_settings,
+)
 from . import load
 
 pytestmark = pytest.mark.timeout(180)
@@ -163,7 +168,7 @@ def test_grpc_port_in_use_stops_start_up(holder):
         server = grpc.server(__import__("concurrent.futures").futures.ThreadPoolExecutor(1))
         taken = server.add_insecure_port("127.0.0.1:0")
         server.start()
-        release = lambda: server.stop(0)  # noqa: E731
+        release = lambda: server.stop(0)
     try:
         http_port = _free_port()
         out = subprocess.run([*TRAJGEN, "--http-port", str(http_port), "--grpc-port", str(taken)],
@@ -261,13 +266,21 @@ DRAIN_LINE = r"drained, exiting \((\d+) requests answered OK, (\d+) accepted req
 
 
 def _classify(outcome: load.Outcome) -> str:
-    """ok, refused (never accepted: not ready / draining / connection refused), or lost."""
+    """ok, refused (never accepted: not ready / draining / connection refused), or lost.
+
+    The client cannot tell "refused" from "accepted, then lost" for a connection error or a
+    CANCELLED call; the server's own counts can, and the test checks them: an accepted request
+    the drain failed is counted as dropped, and one answered OK but lost on the way out makes
+    the server's OK count exceed the clients'.
+    """
     if outcome.code in ("200", "OK"):
         return "ok"
     if outcome.code in ("503", "UNAVAILABLE") and "stopped before" not in outcome.detail:
         return "refused"  # readiness off, or the listener closed
     if outcome.code.startswith("conn:"):
         return "refused"  # the connection was refused or closed before the request was read
+    if outcome.code == "CANCELLED":
+        return "refused"  # a call arriving while the gRPC server shuts down
     return "lost"
 
 

@@ -1,7 +1,8 @@
 """Overload: an open-loop arrival rate of twice the measured capacity for a few seconds, on each
-transport. Admitted requests meet their deadlines, the excess is turned away (429 /
-RESOURCE_EXHAUSTED; on REST faster than admitted requests are served), nothing breaks (no 5xx,
-no connection errors), the server's memory stays bounded and throughput comes back afterwards.
+transport. Admitted requests meet their deadlines, the excess is turned away faster than
+admitted requests are served (429 / RESOURCE_EXHAUSTED, or on gRPC a refused HTTP/2 stream:
+UNAVAILABLE), nothing breaks (no 5xx, no connection errors), the server's memory stays bounded
+and throughput comes back afterwards.
 
 The server runs in its own process (tests/reliability/server.py), so the load generator does
 not share its GIL; on a 2-core machine they still share the cores, which is why the bounds
@@ -74,8 +75,8 @@ async def _scenario(server: SmallServer, transport: str) -> list[load.Phase]:
 
 
 ALLOWED = {"rest": {"200", "429", "504"},
-           # CANCELLED: gRPC's own queue sheds calls beyond its pending limit (docs/reliability.md)
-           "grpc": {"OK", "RESOURCE_EXHAUSTED", "DEADLINE_EXCEEDED", "CANCELLED"}}
+           # UNAVAILABLE: a stream refused beyond the per-connection limit (see Phase.rejected)
+           "grpc": {"OK", "RESOURCE_EXHAUSTED", "UNAVAILABLE", "DEADLINE_EXCEEDED"}}
 
 
 @pytest.mark.parametrize("transport", ["rest", "grpc"])
@@ -97,14 +98,14 @@ def test_twice_capacity_rejects_the_excess_and_recovers(server, transport):
     assert ok, load.count_codes(over.outcomes)  # and the rest was served
     # Admitted requests meet their deadlines (gRPC: by construction, the client's deadline).
     assert load.percentile_ms(ok, 99) <= DEADLINE_S * 1e3 * 1.25, over.row()
-    # Rejections come before the deadline, and on REST quickly: faster than admitted answers
-    # and within a generous bound (the tails of an oversubscribed 2-core machine are scheduling
-    # noise, so the tail bound is the deadline itself). gRPC sheds later: a call waits in the
-    # grpc.aio event loop before any handler code can reject it (docs/reliability.md).
+    # Rejections are quick: faster than admitted answers and within a generous bound; the
+    # tails of an oversubscribed 2-core machine are scheduling noise, so the tail bound is the
+    # deadline itself.
+    assert load.percentile_ms(rejected, 50) < load.percentile_ms(ok, 50), over.row()
+    assert load.percentile_ms(rejected, 50) <= MAX_REJECT_P50_S * 1e3, over.row()
     assert load.percentile_ms(rejected, 99) <= DEADLINE_S * 1e3 * 1.25, over.row()
-    if transport == "rest":
-        assert load.percentile_ms(rejected, 50) < load.percentile_ms(ok, 50), over.row()
-        assert load.percentile_ms(rejected, 50) <= MAX_REJECT_P50_S * 1e3, over.row()
+    unprocessed = [o for o in over.outcomes if o.code == "UNAVAILABLE"]
+    assert all("RST_STREAM" in o.detail for o in unprocessed), unprocessed[:3]
     assert over.rss_growth_mb < MAX_RSS_GROWTH_MB, over.rss_growth_mb
     assert after.throughput() >= MIN_RECOVERY * before.throughput(), (before.row(), after.row())
     assert all(o.code in ("200", "OK") for o in after.outcomes), load.count_codes(after.outcomes)

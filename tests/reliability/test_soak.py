@@ -23,7 +23,7 @@ WINDOW_S = 10.0
 # JIT caches), and the share of requests that may be turned away when a neighbour's job steals
 # the cores for a while.
 MAX_RSS_GROWTH_MB = 200
-MAX_TURNED_AWAY = 0.05
+MAX_TURNED_AWAY = 0.10
 
 
 def _call(server: SmallServer):

@@ -39,7 +39,7 @@ def server():
 
 def _queue_rows(url: str) -> float:
     text = httpx.get(url + "/metrics").text
-    return float(re.search(r"^trajgen_queue_rows (\S+)$", text, re.M).group(1))
+    return float(re.search(r"^trajgen_queue_rows (\S+)$", text, re.MULTILINE).group(1))
 
 
 async def _storm(server: SmallServer) -> list[load.Outcome]:

@@ -360,6 +360,13 @@ def create_server(settings: Settings, engine: Engine) -> tuple[grpc.aio.Server, 
         # gRPC sets SO_REUSEPORT by default: a second server on a port in use would then start
         # and share the port silently instead of failing.
         ("grpc.so_reuseport", 0),
+        # A flood on one connection is shed before any Python runs: beyond this many concurrent
+        # calls HTTP/2 refuses the stream (REFUSED_STREAM: nothing was processed; the client sees
+        # UNAVAILABLE at once, safe to retry). Without it every call becomes a task on the event
+        # loop, and at twice capacity they all queue there until their deadlines. 4x the
+        # in-flight bound leaves room for streams and for cancelled calls not yet retired, so a
+        # client below the in-flight bound is never refused.
+        ("grpc.max_concurrent_streams", 4 * settings.grpc.max_in_flight),
     ])
     _add_servicer(TrajectoryServicer(settings, engine), server)
     health = Health()

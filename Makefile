@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install system-deps serve test test-clients bench lut model evaluate proto clean
+.PHONY: install system-deps serve test test-clients bench bench-reliability lut model evaluate proto clean
 
 # Debian packages some tests need: Chromium for the dashboard test (headless, through
 # Playwright), and gRPC C++ for the C++ client example. As root on a Debian machine
@@ -46,8 +46,17 @@ test: $(STAMP) system-deps
 test-clients: $(STAMP) system-deps
 	$(PY) -m pytest tests/clients
 
+# Every speed benchmark, each beside its baseline; each rewrites its section of docs/benchmarks.md.
 bench: $(STAMP)
 	$(PY) bench/bench_solver.py
+	$(PY) bench/bench_planner.py
+	$(PY) bench/bench_service.py
+	$(PY) bench/bench_optimize.py
+
+# Overload at 2x capacity and a 10-minute soak (docs/reliability.md).
+bench-reliability: $(STAMP)
+	$(PY) bench/bench_overload.py --write-docs
+	$(PY) bench/bench_soak.py --write-docs
 
 # The paper's full look-up table (about 4.0 M goals); resumable, progress on stderr.
 lut: $(STAMP)

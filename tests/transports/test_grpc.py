@@ -286,3 +286,21 @@ def test_cancelled_call_frees_its_queued_work(planner):
         assert stats.cancelled == 1 and stats.queued_rows == 0 and stats.batches == 0, stats
     finally:
         running.stop()
+
+
+def test_in_flight_bound_refuses_and_counts():
+    from prometheus_client import CollectorRegistry, Counter
+
+    from trajgen.errors import Overloaded
+    from trajgen.transports.grpc_server import _InFlight
+
+    refused = Counter("refused", "test", registry=CollectorRegistry())
+    bound = _InFlight(1, refused)
+    with bound:
+        with pytest.raises(Overloaded) as info:
+            with bound:
+                pass
+        assert info.value.retry_after_s > 0
+    with bound:  # the slot came back
+        pass
+    assert refused._value.get() == 1 and bound.count == 0

@@ -58,6 +58,10 @@ class EngineMetrics:
             "Time to compile every bucket of a variant first used after start-up",
             buckets=(0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0), registry=r)
         self.ready = Gauge("trajgen_ready", "1 once the model is loaded and warmed up", registry=r)
+        self.in_flight_rejections = Counter(
+            "trajgen_in_flight_rejections",
+            "Requests a transport refused at its in-flight bound (before the engine saw them)",
+            ["transport"], registry=r)
 
 
 class Engine:

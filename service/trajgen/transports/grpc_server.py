@@ -226,14 +226,17 @@ def _add_servicer(servicer: Any, server: grpc.aio.Server) -> None:
 
 
 class _InFlight:
-    """Requests being worked on; entering beyond `limit` raises Overloaded (limits.py says why)."""
+    """Requests being worked on; entering beyond `limit` raises Overloaded (limits.py says why)
+    and counts the refusal in `rejected`."""
 
-    def __init__(self, limit: int) -> None:
+    def __init__(self, limit: int, rejected: Any) -> None:
         self.limit = limit
         self.count = 0
+        self.rejected = rejected
 
     def __enter__(self) -> None:
         if self.count >= self.limit:
+            self.rejected.inc()
             raise Overloaded(f"{self.count} requests in progress (limit {self.limit}); "
                              "retry shortly", retry_after_s=limits.IN_FLIGHT_RETRY_AFTER_S)
         self.count += 1
@@ -271,7 +274,8 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
         self.model = schema.model_ref(engine.planner)
         token = settings.api_token.get_secret_value() if settings.api_token else None
         self._token = token.encode() if token else None
-        self._in_flight = _InFlight(settings.grpc.max_in_flight)
+        self._in_flight = _InFlight(settings.grpc.max_in_flight,
+                                    engine.metrics.in_flight_rejections.labels("grpc"))
 
     def _check_token(self, context: grpc.aio.ServicerContext) -> None:
         if self._token is None:

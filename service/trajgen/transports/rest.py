@@ -74,8 +74,9 @@ class _Guard:
     """
 
     def __init__(self, app: ASGIApp, *, token: str | None, max_body_bytes: int,
-                 max_in_flight: int = limits.MAX_IN_FLIGHT_REQUESTS) -> None:
+                 max_in_flight: int, rejected: Any) -> None:
         self.app = app
+        self.rejected = rejected  # a Prometheus counter of the refusals
         self.token = token.encode() if token else None
         self.max_body_bytes = max_body_bytes
         self.max_in_flight = max_in_flight
@@ -97,6 +98,7 @@ class _Guard:
         if length is not None and length.isdigit() and int(length) > self.max_body_bytes:
             return await self._too_large(scope, receive, send)
         if scope["method"] == "POST" and self.in_flight >= self.max_in_flight:
+            self.rejected.inc()
             busy = Overloaded(f"{self.in_flight} requests in progress (limit "
                               f"{self.max_in_flight}); retry shortly",
                               retry_after_s=limits.IN_FLIGHT_RETRY_AFTER_S)
@@ -235,7 +237,8 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
 
     token = settings.api_token.get_secret_value() if settings.api_token else None
     app.add_middleware(_Guard, token=token, max_body_bytes=settings.http.max_body_bytes,
-                       max_in_flight=settings.http.max_in_flight)
+                       max_in_flight=settings.http.max_in_flight,
+                       rejected=engine.metrics.in_flight_rejections.labels("rest"))
     if settings.http.cors_origins:  # outermost, so 401/413 answers carry the CORS headers too
         app.add_middleware(CORSMiddleware, allow_origins=settings.http.cors_origins,
                            allow_methods=["GET", "POST"],

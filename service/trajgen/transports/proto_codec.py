@@ -72,34 +72,11 @@ def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, 
     otherwise arrays go in as Python lists (`tolist()` once per array): protobuf iterating numpy
     scalars one by one is about ten times slower.
     """
-    if not generic and plan.jacobian_params is None and plan.controls is None:
-        num_samples = 0 if plan.states is None else plan.states.shape[1]
-        response = pb.GenerateResponse(
-            model=model_ref_message(model), request_id=request_id,
-            timing=pb.Timing(queue_ms=timing.queue_ms, compute_ms=timing.compute_ms,
-                             batch_rows=int(timing.batch_rows)), num_samples=num_samples)
-        if states_bytes and num_samples:
-            response.states_float32_le = np.ascontiguousarray(plan.states, "<f4").tobytes()
-        response.MergeFromString(_trajectories_wire(plan, num_samples > 0 and not states_bytes))
-        return response
     n = plan.params.shape[0]
     num_samples = 0 if plan.states is None else plan.states.shape[1]
     has_states = num_samples > 0 and not states_bytes
-    states = plan.states.transpose(0, 2, 1).tolist() if has_states else None
-    params, errors = plan.params.tolist(), plan.endpoint_error.tolist()
-    in_domain, feasible = plan.in_domain.tolist(), plan.feasible.tolist()
-    converged = plan.converged.tolist()
     with_jacobians = plan.jacobian_params is not None
-    if with_jacobians:
-        jp = plan.jacobian_params.reshape(n, -1).tolist()
-        js = plan.jacobian_states.reshape(n, -1).tolist()
     with_profile = plan.controls is not None
-    if with_profile:
-        controls = plan.controls.transpose(0, 2, 1).tolist() if has_states else None
-        limit, arc = plan.limit_violated.tolist(), plan.violation_arc_length.tolist()
-        profile_ok = plan.profile_feasible.tolist()
-        jc = (plan.jacobian_controls.reshape(n, -1).tolist()
-              if with_jacobians and plan.jacobian_controls is not None else None)
     response = pb.GenerateResponse(
         model=model_ref_message(model), request_id=request_id,
         timing=pb.Timing(queue_ms=timing.queue_ms, compute_ms=timing.compute_ms,
@@ -108,6 +85,22 @@ def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, 
         response.states_float32_le = np.ascontiguousarray(plan.states, "<f4").tobytes()
         if with_profile:
             response.controls_float32_le = np.ascontiguousarray(plan.controls, "<f4").tobytes()
+    if not (generic or with_jacobians or with_profile):
+        response.MergeFromString(_trajectories_wire(plan, has_states))
+        return response
+    states = plan.states.transpose(0, 2, 1).tolist() if has_states else None
+    params, errors = plan.params.tolist(), plan.endpoint_error.tolist()
+    in_domain, feasible = plan.in_domain.tolist(), plan.feasible.tolist()
+    converged = plan.converged.tolist()
+    if with_jacobians:
+        jp = plan.jacobian_params.reshape(n, -1).tolist()
+        js = plan.jacobian_states.reshape(n, -1).tolist()
+    if with_profile:
+        controls = plan.controls.transpose(0, 2, 1).tolist() if has_states else None
+        limit, arc = plan.limit_violated.tolist(), plan.violation_arc_length.tolist()
+        profile_ok = plan.profile_feasible.tolist()
+        jc = (plan.jacobian_controls.reshape(n, -1).tolist()
+              if with_jacobians and plan.jacobian_controls is not None else None)
     for i in range(n):
         p, e = params[i], errors[i]
         t = response.trajectories.add(

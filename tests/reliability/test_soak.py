@@ -68,8 +68,12 @@ def test_soak_at_80_percent_has_bounded_memory_and_steady_latency():
     codes = load.count_codes(outcomes)
     phase = load.Phase("soak", "", outcomes, SOAK_S, skipped)
     assert skipped == 0 and not phase.server_errors(), codes
+    # UNAVAILABLE only as a stream refused beyond the per-connection limit (nothing processed),
+    # as in test_overload.py; it counts as turned away.
     assert set(codes) <= {"200", "OK", "429", "RESOURCE_EXHAUSTED", "504",
-                          "DEADLINE_EXCEEDED"}, codes
+                          "DEADLINE_EXCEEDED", "UNAVAILABLE"}, codes
+    refused = [o for o in outcomes if o.code == "UNAVAILABLE"]
+    assert all("RST_STREAM" in o.detail for o in refused), refused[:3]
     turned_away = 1 - len(phase.ok()) / len(outcomes)
     assert turned_away <= MAX_TURNED_AWAY, codes
     assert growth < MAX_RSS_GROWTH_MB, samples

@@ -1,6 +1,7 @@
 """gRPC transport: `create_server(settings, engine) -> (server, port)`; a thin servicer.
 
-Each RPC converts its message to a dict, validates it with the same pydantic model as REST
+Each RPC converts its message to a dict (goals stay messages, read by attribute), validates it
+with the same pydantic model as REST
 (`schema.py`), awaits the engine and encodes. Errors go through the one ERROR_TABLE via
 `context.abort`, with the failing field in the details and in "trajgen-field" trailing metadata.
 Also served: grpc.health.v1 (NOT_SERVING until warm-up is done and during drain; the health
@@ -42,11 +43,13 @@ from trajgen.transports.proto.trajgen.v1 import trajgen_pb2_grpc as pb_grpc
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["TrajectoryService"].full_name
 _PRIORITY = {pb.PRIORITY_UNSPECIFIED: "realtime", pb.PRIORITY_REALTIME: "realtime",
              pb.PRIORITY_BULK: "bulk"}
-_GOAL_FIELDS = ("x", "y", "theta", "kappa0", "kappa_f")
 
 
-def _goals(message: Any) -> list[dict[str, float]]:
-    return [{k: getattr(g, k) for k in _GOAL_FIELDS} for g in message.goals]
+def _goals(message: Any) -> list[Any]:
+    """The Goal messages themselves: `schema.validate(..., from_attributes=True)` reads their
+    fields (names as in schema.Goal) in pydantic's core, three times faster than dicts built here,
+    with the same errors."""
+    return list(message.goals)
 
 
 def _timeout_ms(message: Any, context: grpc.aio.ServicerContext) -> float | None:
@@ -291,7 +294,8 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
         if request.states_encoding not in pb.StatesEncoding.values():
             raise InvalidRequest(f"unknown states_encoding {request.states_encoding}",
                                  field="states_encoding")
-        body = schema.validate(schema.GenerateRequest, generate_request_dict(request, context))
+        body = schema.validate(schema.GenerateRequest, generate_request_dict(request, context),
+                               from_attributes=True)
         plan, timing = await self.engine.generate(body.goal_array(), body.variant(),
                                                   timeout_s=body.timeout_s,
                                                   priority=body.priority_level(),
@@ -324,7 +328,8 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
 
     @_rpc
     async def ComputeVjp(self, request, context):
-        body = schema.validate(schema.VjpRequest, vjp_request_dict(request, context))
+        body = schema.validate(schema.VjpRequest, vjp_request_dict(request, context),
+                               from_attributes=True)
         grads = await self.engine.vjp(body.goal_array(), body.cotangent_array(),
                                       refine_steps=body.refine_steps, timeout_s=body.timeout_s,
                                       **body.control_options())
@@ -332,7 +337,8 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
 
     @_rpc
     async def OptimizeGoals(self, request, context):
-        body = schema.validate(schema.OptimizeRequest, optimize_request_dict(request, context))
+        body = schema.validate(schema.OptimizeRequest, optimize_request_dict(request, context),
+                               from_attributes=True)
         result = await self.engine.optimize(body.goal_array(), body.cost_spec(),
                                             timeout_s=body.timeout_s, **body.options())
         return encode_optimize(result, self.model)

@@ -309,10 +309,14 @@ class OptimizeRequest(_Options):
         return spec
 
 
-def validate(model: type[BaseModel], data: Any) -> Any:
-    """Validate a dict (a decoded gRPC message) into `model`; InvalidRequest names the field."""
+def validate(model: type[BaseModel], data: Any, *, from_attributes: bool = False) -> Any:
+    """Validate a dict (a decoded gRPC message) into `model`; InvalidRequest names the field.
+
+    from_attributes: nested models may be given as objects with those attributes (gRPC's Goal
+    messages), read as if they were dicts.
+    """
     try:
-        return model.model_validate(data)
+        return model.model_validate(data, from_attributes=from_attributes)
     except ValidationError as exc:
         raise invalid_from(exc.errors()) from None
 

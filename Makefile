@@ -26,8 +26,9 @@ install: $(STAMP)
 system-deps:
 	@if [ -e /usr/bin/chromium ] && [ -e /usr/bin/grpc_cpp_plugin ]; then exit 0; fi; \
 	if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
-	    $(SYSTEM_PACKAGES) >/dev/null; \
+	  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	    $(SYSTEM_PACKAGES) >/dev/null; } \
+	  || echo "note: apt-get could not install $(SYSTEM_PACKAGES): the browser and C++ tests will skip"; \
 	else echo "note: not root on Debian: install $(SYSTEM_PACKAGES) for the browser and C++ tests"; fi
 
 serve: $(STAMP)

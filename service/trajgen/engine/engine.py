@@ -157,9 +157,7 @@ class Engine:
         `profile` is the `(6,)` columns of a speed profile (`controls.columns_for`), required
         exactly when the variant has a speed profile; they travel with every goal row.
         """
-        if not self.ready:
-            self.metrics.requests.labels("not_ready").inc()
-            raise NotReady("the engine is not ready (warming up or draining)")
+        self._check_ready()
         try:
             if not self.planner.is_warm(variant):  # a warm variant was checked when compiled
                 variant.check()
@@ -179,30 +177,43 @@ class Engine:
         plan = Plan(**{k: result.arrays.get(k) for k in Plan._fields})
         return plan, Timing(result.queue_s * 1e3, result.compute_s * 1e3, result.batch_rows)
 
+    def _check_ready(self) -> None:
+        if not self.ready:
+            self.metrics.requests.labels("not_ready").inc()
+            raise NotReady("the engine is not ready (warming up or draining)")
+
+    async def _on_worker(self, what: str, timeout_s: float, fn: Any, *args: Any,
+                         cancel: threading.Event | None = None, **kwargs: Any) -> Any:
+        """`fn(*args, **kwargs)` on a worker thread (JAX is thread-safe), not on the batcher's
+        device thread; waits up to timeout_s, then raises DeadlineExceeded (and sets `cancel`, which
+        a cooperative fn watches). Outcomes are counted like the batched requests'."""
+        try:
+            try:
+                result = await asyncio.wait_for(asyncio.to_thread(fn, *args, **kwargs), timeout_s)
+            except TimeoutError:
+                raise DeadlineExceeded(
+                    f"the {what} did not finish within {timeout_s:.3g} s") from None
+            finally:
+                if cancel is not None:
+                    cancel.set()  # the worker stops after its current step if still running
+        except TrajgenError as exc:
+            self.metrics.requests.labels(type(exc).__name__).inc()
+            raise
+        self._ok.inc()
+        return result
+
     async def vjp(self, goals: object, state_cotangents: object, *, refine_steps: int = 0,
                   timeout_s: float | None = None, **controls: Any) -> np.ndarray:
         """`Planner.vjp` off the event loop: `(n, 5)` goal gradients. Raises TrajgenError types.
 
-        The VJP is rare and not batched; it runs on a worker thread (JAX is thread-safe), not on
-        the batcher's device thread, and gives up waiting after timeout_s (default the batcher's).
-        `controls` are Planner.vjp's control_cotangents, speed_profile and vehicle.
+        The VJP is rare and not batched; it runs on a worker thread and gives up waiting after
+        timeout_s (default the batcher's). `controls` are Planner.vjp's control_cotangents,
+        speed_profile and vehicle.
         """
-        if not self.ready:
-            self.metrics.requests.labels("not_ready").inc()
-            raise NotReady("the engine is not ready (warming up or draining)")
+        self._check_ready()
         timeout = self.config.default_timeout_s if timeout_s is None else timeout_s
-        try:
-            work = asyncio.to_thread(self.planner.vjp, goals, state_cotangents,
+        return await self._on_worker("VJP", timeout, self.planner.vjp, goals, state_cotangents,
                                      refine_steps=refine_steps, **controls)
-            try:
-                grads = await asyncio.wait_for(work, timeout)
-            except TimeoutError:
-                raise DeadlineExceeded(f"the VJP did not finish within {timeout:.3g} s") from None
-        except TrajgenError as exc:
-            self.metrics.requests.labels(type(exc).__name__).inc()
-            raise
-        self.metrics.requests.labels("ok").inc()
-        return grads
 
     async def optimize(self, goals: object, cost: CostSpec, *, timeout_s: float | None = None,
                        **options: Any) -> OptimizeResult:
@@ -213,27 +224,12 @@ class Engine:
         timeout_s, default the loop's time budget plus the batcher's default timeout; when it
         passes the loop is told to stop after its current step and DeadlineExceeded is raised.
         """
-        if not self.ready:
-            self.metrics.requests.labels("not_ready").inc()
-            raise NotReady("the engine is not ready (warming up or draining)")
+        self._check_ready()
         budget_s = options.get("time_budget_s", DEFAULT_OPTIMIZE_TIME_MS / 1e3)
         timeout = self.config.default_timeout_s + budget_s if timeout_s is None else timeout_s
         stop = threading.Event()
-        try:
-            work = asyncio.to_thread(optimize_goals, self.planner, goals, cost, stop=stop,
-                                     **options)
-            try:
-                result = await asyncio.wait_for(work, timeout)
-            except TimeoutError:
-                raise DeadlineExceeded(
-                    f"the optimisation did not finish within {timeout:.3g} s") from None
-            finally:
-                stop.set()  # the worker thread stops after its current step if still running
-        except TrajgenError as exc:
-            self.metrics.requests.labels(type(exc).__name__).inc()
-            raise
-        self.metrics.requests.labels("ok").inc()
-        return result
+        return await self._on_worker("optimisation", timeout, optimize_goals, self.planner, goals,
+                                     cost, cancel=stop, stop=stop, **options)
 
     def health(self) -> dict[str, Any]:
         """Liveness: the device thread is alive and not stuck."""

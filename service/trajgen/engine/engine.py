@@ -15,7 +15,7 @@ from trajgen.core.solver import as_goal_array
 from trajgen.engine.batcher import Batcher, BatcherConfig, BatchOutput, Priority
 from trajgen.engine.controls import widen
 from trajgen.engine.optimize import CostSpec, OptimizeResult, optimize_goals
-from trajgen.engine.planner import Plan, Planner, Variant, bucket_for
+from trajgen.engine.planner import Plan, Planner, Variant
 from trajgen.errors import DeadlineExceeded, InvalidRequest, NotReady, TrajgenError
 from trajgen.limits import DEFAULT_OPTIMIZE_TIME_MS
 
@@ -130,7 +130,7 @@ class Engine:
         if self.planner.is_warm(variant, rows):
             return timeout_s
         t0 = time.monotonic()
-        key = (variant, bucket_for(min(rows, self.planner.buckets[-1]), self.planner.buckets))
+        key = (variant, self.planner.bucket_of(rows))
         future = self._compiling.get(key)
         if future is None:
             loop = asyncio.get_running_loop()

@@ -347,10 +347,13 @@ class Planner:
                     self._warm = {pair for pair in self._warm if pair[0] != evicted}
             return self._fns[key]
 
+    def bucket_of(self, rows: int) -> int:
+        """The bucket a batch of `rows` rows runs in (more than the largest are split into it)."""
+        return bucket_for(min(rows, self.buckets[-1]), self.buckets)
+
     def _sizes(self, rows: int | None) -> tuple[int, ...]:
         """Every bucket (rows None) or the one bucket a batch of `rows` rows runs in."""
-        return self.buckets if rows is None else (bucket_for(min(rows, self.buckets[-1]),
-                                                             self.buckets),)
+        return self.buckets if rows is None else (self.bucket_of(rows),)
 
     def is_warm(self, variant: Variant, rows: int | None = None) -> bool:
         """Running `variant` costs no compilation: for every bucket, or for `rows` rows.

@@ -198,7 +198,9 @@ def test_run_service_leaves_no_port_bound_when_the_other_is_taken(small_planner)
 # ------------------------------------------------------------------------------------ a failing batch
 
 POISON_X = 7.125  # a goal row with this x makes the (wrapped) device raise
-POISON_VARIANT = Variant(num_samples=0)
+# One variant per transport's poisoned request: rows of one variant may share a batch, and the
+# test counts one failed batch for each.
+POISON_VARIANTS = {"rest": Variant(num_samples=0), "grpc": Variant(num_samples=2)}
 
 
 @pytest.fixture(scope="module")
@@ -214,7 +216,7 @@ def poisoned():
 
     planner.run_bucket = run_bucket  # instance attribute: what the engine calls
     running = ServiceThread(make_settings(batcher={"max_delay_s": 0.002}), planner,
-                            warmup_variants=(TEST_VARIANT, POISON_VARIANT)).start()
+                            warmup_variants=(TEST_VARIANT, *POISON_VARIANTS.values())).start()
     running.wait_ready()
     yield running
     running.stop()
@@ -231,10 +233,10 @@ def test_exception_in_a_batch_fails_that_batch_only(poisoned):
             load.GENERATE_PATH, load.rest_body(good, num_samples=8)))
         ok_grpc = load.grpc_caller(channel, load.grpc_request(good, num_samples=8)
                                    .SerializeToString())
-        bad_rest = load.rest_caller(pool, load.post_json(
-            load.GENERATE_PATH, load.rest_body(bad, num_samples=0)))
-        bad_grpc = load.grpc_caller(channel, load.grpc_request(bad, num_samples=0)
-                                    .SerializeToString())
+        bad_rest = load.rest_caller(pool, load.post_json(load.GENERATE_PATH, load.rest_body(
+            bad, num_samples=POISON_VARIANTS["rest"].num_samples)))
+        bad_grpc = load.grpc_caller(channel, load.grpc_request(
+            bad, num_samples=POISON_VARIANTS["grpc"].num_samples).SerializeToString())
         calls = [ok_rest, ok_grpc] * 30
         calls[10:10] = [bad_rest, bad_grpc]
         try:

@@ -11,7 +11,7 @@ the serving path, float64 for the exact solver).
 Internally the curvature is the cubic through the four knots written in the normalised arc length
 u = s / sf in [0, 1] (a Lagrange basis), so nothing is divided by sf^3; the heading is its exact
 integral, theta(u) = sf * sum_j k_j H_j(u). Positions are Gauss-Legendre quadratures of cos/sin of
-that heading.
+that heading, with sin and cos from `trig.sincos`.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.polynomial import polynomial as npoly
 
+from trajgen.core.trig import sincos
 from trajgen.limits import DEFAULT_VEHICLE, VehicleProfile
 
 Array = jax.Array
@@ -188,7 +189,8 @@ def endpoint(params: Array, *, panels: int = ENDPOINT_PANELS) -> Array:
     w = jnp.asarray(w_nodes, dtype=params.dtype)
     sf = _arc_length(params)
     theta = sf * (_knots(params) @ jnp.asarray(_heading_basis_at(panels), dtype=params.dtype))
-    return jnp.stack([sf * (w @ jnp.cos(theta)), sf * (w @ jnp.sin(theta)), final_heading(params)])
+    sin, cos = sincos(theta)
+    return jnp.stack([sf * (w @ cos), sf * (w @ sin), final_heading(params)])
 
 
 def endpoint_and_jacobian(params: Array, *, panels: int = ENDPOINT_PANELS) -> tuple[Array, Array]:
@@ -213,7 +215,8 @@ def endpoint_and_jacobian(params: Array, *, panels: int = ENDPOINT_PANELS) -> tu
     knots, sf = _knots(params), _arc_length(params)
     per_metre = knots @ heading_basis  # theta / sf at the nodes
     theta = sf * per_metre
-    cos_w, sin_w = w * jnp.cos(theta), w * jnp.sin(theta)
+    sin, cos = sincos(theta)
+    cos_w, sin_w = w * cos, w * sin
     x, y = sf * cos_w.sum(), sf * sin_w.sum()
     simpson = jnp.asarray([1.0, 3.0, 3.0, 1.0], dtype=dtype) / 8
     theta_f = sf * (knots @ simpson)
@@ -246,7 +249,8 @@ def position(params: Array, s: Array) -> Array:
     w = jnp.asarray(w_np, dtype=params.dtype)
     theta = _heading_at_u(params, u_end[:, None] * u_nodes[None, :])  # (m, nodes)
     scale = (sf * u_end)[:, None]
-    return jnp.stack([(jnp.cos(theta) * w).sum(-1), (jnp.sin(theta) * w).sum(-1)], -1) * scale
+    sin, cos = sincos(theta)
+    return jnp.stack([(cos * w).sum(-1), (sin * w).sum(-1)], -1) * scale
 
 
 def _gap_nodes(num_samples: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -277,8 +281,9 @@ def sample_states(params: Array, num_samples: int) -> Array:
     nodes, weights, _ = _gap_nodes(num_samples)
     theta_nodes = _heading_at_u(params, jnp.asarray(nodes, dtype=dtype))  # (gaps, per_gap)
     w = jnp.asarray(weights, dtype=dtype)
-    dx = sf * (w * jnp.cos(theta_nodes)).sum(-1)
-    dy = sf * (w * jnp.sin(theta_nodes)).sum(-1)
+    sin, cos = sincos(theta_nodes)
+    dx = sf * (w * cos).sum(-1)
+    dy = sf * (w * sin).sum(-1)
     zero = jnp.zeros((1,), dtype)
     x = jnp.concatenate([zero, jnp.cumsum(dx)])
     y = jnp.concatenate([zero, jnp.cumsum(dy)])

@@ -1,4 +1,5 @@
-"""The numpy wire encoder of plain plans builds the same GenerateResponse as the generic one."""
+"""The numpy wire encoder of plain plans builds the same GenerateResponse as the generic one, as a
+message (encode_plan) and as bytes (serialize_plan, what gRPC sends)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import numpy as np
 import pytest
 
 from trajgen.engine.planner import Plan
-from trajgen.transports.proto_codec import encode_plan
+from trajgen.transports.proto.trajgen.v1 import trajgen_pb2 as pb
+from trajgen.transports.proto_codec import encode_plan, serialize_plan
 
 MODEL = {"name": "default", "version": "test"}
 
@@ -40,3 +42,5 @@ def test_wire_encoder_matches_the_generic_encoder(n, num_samples, states_bytes):
                                       plan.states[-1, :, 4])
     assert fast.trajectories[-1].converged == bool(plan.converged[-1])
     assert fast.SerializeToString() == generic.SerializeToString()
+    wire = serialize_plan(plan, _Timing, MODEL, 42, states_bytes=states_bytes)
+    assert pb.GenerateResponse.FromString(wire) == generic

@@ -36,7 +36,7 @@ from trajgen.errors import (
 )
 from trajgen.transports import schema
 from trajgen.transports.errors import lookup
-from trajgen.transports.proto_codec import encode_optimize, encode_plan, model_ref_message
+from trajgen.transports.proto_codec import encode_optimize, model_ref_message, serialize_plan
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2 as pb
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2_grpc as pb_grpc
 
@@ -208,6 +208,12 @@ def _decoded(request: Any) -> Any:
     return request
 
 
+def _serialize(response: Any) -> bytes:
+    """A response message's bytes; handlers may also return bytes already serialized
+    (`serialize_plan`), which go out as they are."""
+    return response if isinstance(response, bytes) else response.SerializeToString()
+
+
 def _add_servicer(servicer: Any, server: grpc.aio.Server) -> None:
     """Like the generated add_TrajectoryServiceServicer_to_server, for every method of the
     service descriptor, but with request parsing that never raises (`_lenient`)."""
@@ -222,7 +228,7 @@ def _add_servicer(servicer: Any, server: grpc.aio.Server) -> None:
         handlers[method.name] = factory(
             getattr(servicer, method.name),
             request_deserializer=_lenient(getattr(pb, method.input_type.name)),
-            response_serializer=getattr(pb, method.output_type.name).SerializeToString)
+            response_serializer=_serialize)
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service.full_name,
                                                                           handlers),))
     server.add_registered_method_handlers(service.full_name, handlers)
@@ -290,7 +296,8 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
             raise Unauthenticated("missing or wrong bearer token")
 
     async def _generate(self, request: pb.GenerateRequest,
-                        context: grpc.aio.ServicerContext) -> pb.GenerateResponse:
+                        context: grpc.aio.ServicerContext) -> bytes:
+        """A GenerateResponse, serialized."""
         if request.states_encoding not in pb.StatesEncoding.values():
             raise InvalidRequest(f"unknown states_encoding {request.states_encoding}",
                                  field="states_encoding")
@@ -300,15 +307,15 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
                                                   timeout_s=body.timeout_s,
                                                   priority=body.priority_level(),
                                                   profile=body.profile_columns())
-        return encode_plan(plan, timing, self.model, request.request_id,
-                           states_bytes=request.states_encoding == pb.STATES_ENCODING_FLOAT32_LE)
+        return serialize_plan(plan, timing, self.model, request.request_id,
+                              states_bytes=request.states_encoding == pb.STATES_ENCODING_FLOAT32_LE)
 
     @_rpc
     async def Generate(self, request, context):
         return await self._generate(request, context)
 
     async def GenerateStream(self, request_iterator: AsyncIterator[pb.GenerateRequest],
-                             context: grpc.aio.ServicerContext) -> AsyncIterator[pb.GenerateResponse]:
+                             context: grpc.aio.ServicerContext) -> AsyncIterator[bytes]:
         """One answer per request, in order; an error ends the stream with its status."""
         try:
             self._check_token(context)

@@ -26,19 +26,34 @@ def _varint(value: int) -> bytes:
             return bytes(out)
 
 
-def _fixed32_fields(values: np.ndarray) -> np.ndarray:
-    """`(n, k)` floats -> `(n, 5 k)` bytes of fields 1..k of wire type fixed32 (a float each)."""
-    n, k = values.shape
-    out = np.empty((n, k, 5), np.uint8)
-    out[:, :, 0] = [(field << 3) | 5 for field in range(1, k + 1)]
-    out[:, :, 1:] = np.ascontiguousarray(values, "<f4").view(np.uint8).reshape(n, k, 4)
-    return out.reshape(n, 5 * k)
+class _Row:
+    """Fills one `(n, L)` uint8 buffer, column block by column block, with the wire bytes of n
+    messages of the same length (each a column of per-message values between constant bytes)."""
+
+    def __init__(self, n: int, length: int) -> None:
+        self.buffer = np.empty((n, length), np.uint8)
+        self.at = 0
+
+    def constant(self, data: bytes) -> None:
+        self.buffer[:, self.at:self.at + len(data)] = np.frombuffer(data, np.uint8)
+        self.at += len(data)
+
+    def column(self, values: np.ndarray) -> None:
+        """`(n, w)` uint8 per-message bytes."""
+        self.buffer[:, self.at:self.at + values.shape[1]] = values
+        self.at += values.shape[1]
+
+    def fixed32_fields(self, values: np.ndarray) -> None:
+        """`(n, k)` floats as fields 1..k of wire type fixed32 (a float each)."""
+        floats = np.ascontiguousarray(values, "<f4").view(np.uint8).reshape(len(values), -1, 4)
+        for field in range(1, floats.shape[1] + 1):
+            self.constant(bytes([(field << 3) | 5]))
+            self.column(floats[:, field - 1])
 
 
-def _length_delimited(field: int, body: np.ndarray) -> np.ndarray:
-    """`(n, L)` message bodies -> `(n, L')` bytes of field `field` holding them (wire type 2)."""
-    head = np.frombuffer(bytes([(field << 3) | 2]) + _varint(body.shape[1]), np.uint8)
-    return np.concatenate([np.broadcast_to(head, (body.shape[0], head.size)), body], axis=1)
+def _tag(field: int, length: int) -> bytes:
+    """Key and length of a length-delimited field (wire type 2)."""
+    return bytes([(field << 3) | 2]) + _varint(length)
 
 
 def _trajectories_wire(plan: Any, with_states: bool) -> bytes:
@@ -46,21 +61,69 @@ def _trajectories_wire(plan: Any, with_states: bool) -> bytes:
 
     The message-by-message encoder costs about 10 us per trajectory in Python, as much as
     planning it; every Trajectory of a plan without Jacobians or a profile has the same length
-    (S fixed per request), so its bytes are columns of one `(n, L)` array. Parsed, they are the
-    same message `encode_plan`'s generic path builds (tests/transports check it).
+    (S fixed per request), so its bytes are columns of one `(n, L)` array, written in place.
+    Parsed, they are the same message `encode_plan`'s generic path builds (tests/transports
+    check it).
     """
     n = plan.params.shape[0]
-    flags = np.stack([plan.in_domain, plan.feasible, plan.converged], axis=1).astype(np.uint8)
-    bools = np.empty((n, 3, 2), np.uint8)
-    bools[:, :, 0] = [(4 << 3), (5 << 3), (6 << 3)]  # fields 4-6, wire type varint
-    bools[:, :, 1] = flags
-    parts = [_length_delimited(1, _fixed32_fields(plan.params))]
+    samples = plan.states.shape[1] if with_states else 0
+    column_field = 4 * samples  # one packed float column of the states
+    states_body = 5 * (len(_tag(1, column_field)) + column_field)
+    body = (2 + 25) + (2 + 15) + 6  # params, endpoint_error, three bools
     if with_states:
+        body += len(_tag(2, states_body)) + states_body
+    head = _tag(2, body)
+    row = _Row(n, len(head) + body)
+    row.constant(head)
+    row.constant(_tag(1, 25))
+    row.fixed32_fields(plan.params)
+    if with_states:
+        row.constant(_tag(2, states_body))
         columns = np.ascontiguousarray(plan.states.transpose(0, 2, 1), "<f4")  # (n, 5, S)
-        packed = [_length_delimited(k + 1, columns[:, k].view(np.uint8)) for k in range(5)]
-        parts.append(_length_delimited(2, np.concatenate(packed, axis=1)))
-    parts += [_length_delimited(3, _fixed32_fields(plan.endpoint_error)), bools.reshape(n, 6)]
-    return _length_delimited(2, np.concatenate(parts, axis=1)).tobytes()
+        for k in range(5):
+            row.constant(_tag(k + 1, column_field))
+            row.column(columns[:, k].view(np.uint8))
+    row.constant(_tag(3, 15))
+    row.fixed32_fields(plan.endpoint_error)
+    flags = np.stack([plan.in_domain, plan.feasible, plan.converged], axis=1).astype(np.uint8)
+    for i, field in enumerate((4, 5, 6)):  # varint bools
+        row.constant(bytes([field << 3]))
+        row.column(flags[:, i:i + 1])
+    assert row.at == row.buffer.shape[1]
+    return row.buffer.tobytes()
+
+
+def _response_head(plan: Any, timing: Any, model: dict[str, str], request_id: int,
+                   states_bytes: bool) -> pb.GenerateResponse:
+    """Every GenerateResponse field but the trajectories."""
+    num_samples = 0 if plan.states is None else plan.states.shape[1]
+    response = pb.GenerateResponse(
+        model=model_ref_message(model), request_id=request_id,
+        timing=pb.Timing(queue_ms=timing.queue_ms, compute_ms=timing.compute_ms,
+                         batch_rows=int(timing.batch_rows)), num_samples=num_samples)
+    if states_bytes and num_samples:
+        response.states_float32_le = np.ascontiguousarray(plan.states, "<f4").tobytes()
+        if plan.controls is not None:
+            response.controls_float32_le = np.ascontiguousarray(plan.controls, "<f4").tobytes()
+    return response
+
+
+def _is_plain(plan: Any) -> bool:
+    """No Jacobians and no profile: every Trajectory has the same length (`_trajectories_wire`)."""
+    return plan.jacobian_params is None and plan.controls is None
+
+
+def serialize_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, *,
+                   states_bytes: bool = False) -> bytes:
+    """`encode_plan(...).SerializeToString()`, without building the trajectory messages for a
+    plain plan: the head's bytes followed by `_trajectories_wire` (protobuf merges concatenated
+    messages, so this parses to the same message; the field order differs)."""
+    if not _is_plain(plan):
+        return encode_plan(plan, timing, model, request_id, states_bytes=states_bytes,
+                           generic=True).SerializeToString()
+    head = _response_head(plan, timing, model, request_id, states_bytes)
+    with_states = head.num_samples > 0 and not states_bytes
+    return head.SerializeToString() + _trajectories_wire(plan, with_states)
 
 
 def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, *,
@@ -73,19 +136,11 @@ def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, 
     scalars one by one is about ten times slower.
     """
     n = plan.params.shape[0]
-    num_samples = 0 if plan.states is None else plan.states.shape[1]
-    has_states = num_samples > 0 and not states_bytes
+    response = _response_head(plan, timing, model, request_id, states_bytes)
+    has_states = response.num_samples > 0 and not states_bytes
     with_jacobians = plan.jacobian_params is not None
     with_profile = plan.controls is not None
-    response = pb.GenerateResponse(
-        model=model_ref_message(model), request_id=request_id,
-        timing=pb.Timing(queue_ms=timing.queue_ms, compute_ms=timing.compute_ms,
-                         batch_rows=int(timing.batch_rows)), num_samples=num_samples)
-    if states_bytes and num_samples:
-        response.states_float32_le = np.ascontiguousarray(plan.states, "<f4").tobytes()
-        if with_profile:
-            response.controls_float32_le = np.ascontiguousarray(plan.controls, "<f4").tobytes()
-    if not (generic or with_jacobians or with_profile):
+    if not generic and _is_plain(plan):
         response.MergeFromString(_trajectories_wire(plan, has_states))
         return response
     states = plan.states.transpose(0, 2, 1).tolist() if has_states else None

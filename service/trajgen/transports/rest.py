@@ -26,7 +26,7 @@ from trajgen import limits
 from trajgen.errors import Overloaded, TrajgenError
 from trajgen.transports import schema
 from trajgen.transports.errors import PROBLEM_CONTENT_TYPE, lookup, problem, problem_for
-from trajgen.transports.proto_codec import PROTOBUF_CONTENT_TYPE, encode_plan
+from trajgen.transports.proto_codec import PROTOBUF_CONTENT_TYPE, serialize_plan
 
 # Probes and scrapes never need the token (a kubelet or Prometheus has none); nor does the
 # dashboard page and its files, which hold no data (the page sends the token on its API calls).
@@ -182,8 +182,7 @@ def create_app(settings: Settings, engine: Engine) -> FastAPI:
                                              priority=body.priority_level(),
                                              profile=body.profile_columns())
         if PROTOBUF_CONTENT_TYPE in request.headers.get("accept", ""):
-            message = encode_plan(plan, timing, model, 0)
-            return Response(message.SerializeToString(), media_type=PROTOBUF_CONTENT_TYPE)
+            return Response(serialize_plan(plan, timing, model, 0), media_type=PROTOBUF_CONTENT_TYPE)
         return OrjsonResponse(schema.plan_to_dict(plan, timing, model))
 
     @app.post("/v1/trajectories:vjp", response_class=OrjsonResponse,

@@ -48,7 +48,7 @@ _PRIORITY = {pb.PRIORITY_UNSPECIFIED: "realtime", pb.PRIORITY_REALTIME: "realtim
 def _goals(message: Any) -> list[Any]:
     """The Goal messages themselves: `schema.validate(..., from_attributes=True)` reads their
     fields (names as in schema.Goal) in pydantic's core, three times faster than dicts built here,
-    with the same errors."""
+    with the same errors (Generate checks them faster still, with `schema.goal_rows`)."""
     return list(message.goals)
 
 
@@ -63,10 +63,11 @@ def _timeout_ms(message: Any, context: grpc.aio.ServicerContext) -> float | None
     return deadline_ms if asked is None else min(asked, deadline_ms)
 
 
-def generate_request_dict(message: pb.GenerateRequest,
+def generate_options_dict(message: pb.GenerateRequest,
                           context: grpc.aio.ServicerContext) -> dict[str, Any]:
-    """A GenerateRequest as the REST body it means (validated by schema.GenerateRequest)."""
-    data: dict[str, Any] = {"goals": _goals(message), "jacobians": message.jacobians,
+    """A GenerateRequest but its goals as the REST body it means (validated by
+    schema.GenerateOptions)."""
+    data: dict[str, Any] = {"jacobians": message.jacobians,
                             "refine_steps": message.refine_steps,
                             "priority": _PRIORITY.get(message.priority, str(message.priority))}
     if message.HasField("num_samples"):
@@ -301,9 +302,9 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
         if request.states_encoding not in pb.StatesEncoding.values():
             raise InvalidRequest(f"unknown states_encoding {request.states_encoding}",
                                  field="states_encoding")
-        body = schema.validate(schema.GenerateRequest, generate_request_dict(request, context),
-                               from_attributes=True)
-        plan, timing = await self.engine.generate(body.goal_array(), body.variant(),
+        goals = schema.goal_rows(request.goals)
+        body = schema.validate(schema.GenerateOptions, generate_options_dict(request, context))
+        plan, timing = await self.engine.generate(goals, body.variant(),
                                                   timeout_s=body.timeout_s,
                                                   priority=body.priority_level(),
                                                   profile=body.profile_columns())

@@ -84,26 +84,55 @@ def _profile_columns(speed_profile: SpeedProfile | None, vehicle: Vehicle | None
                                 max_lateral_accel=v.max_lateral_accel)
 
 
-class _Options(BaseModel):
+class _Goals(BaseModel):
     model_config = _STRICT
     goals: list[Goal] = Field(min_length=1, max_length=limits.MAX_GOALS_PER_REQUEST,
                               description=f"1 to {limits.MAX_GOALS_PER_REQUEST} goals")
-    refine_steps: int = Field(0, ge=0, le=limits.MAX_REFINE_STEPS,
-                              description="damped Newton steps after the network (0 = raw network)")
-    timeout_ms: float | None = Field(None, gt=0, le=limits.MAX_TIMEOUT_MS,
-                                     description="deadline from arrival, ms (default: server's)")
 
     def goal_array(self) -> np.ndarray:
         """`(n, 5)` float32 rows (x, y, theta, kappa0, kappa_f)."""
         return np.array([(g.x, g.y, g.theta, g.kappa0, g.kappa_f) for g in self.goals], np.float32)
+
+
+# Goal's bounds in the order of goal_array's columns, for goal_rows.
+_GOAL_HIGH = np.array([_XY, _XY, _TH, _K, _K])
+
+
+def goal_rows(goals: Any) -> np.ndarray:
+    """`_Goals(goals=goals).goal_array()` for objects with Goal's attributes (gRPC's Goal
+    messages, whose fields are always floats), checked in bulk with numpy: about five times
+    faster for 500 goals. When any goal fails, pydantic validates the list, so the error names
+    the field exactly as it would ("goals[3].theta").
+
+    Returns:
+      `(n, 5)` float32.
+    """
+    goals = list(goals)
+    rows = np.array([(g.x, g.y, g.theta, g.kappa0, g.kappa_f) for g in goals], np.float64)
+    if (1 <= len(goals) <= limits.MAX_GOALS_PER_REQUEST
+            and np.all(np.abs(rows) <= _GOAL_HIGH)):  # NaN and inf fail
+        return rows.astype(np.float32)
+    return validate(_Goals, {"goals": goals}, from_attributes=True).goal_array()
+
+
+class _Settings(BaseModel):
+    model_config = _STRICT
+    refine_steps: int = Field(0, ge=0, le=limits.MAX_REFINE_STEPS,
+                              description="damped Newton steps after the network (0 = raw network)")
+    timeout_ms: float | None = Field(None, gt=0, le=limits.MAX_TIMEOUT_MS,
+                                     description="deadline from arrival, ms (default: server's)")
 
     @property
     def timeout_s(self) -> float | None:
         return None if self.timeout_ms is None else self.timeout_ms / 1e3
 
 
-class GenerateRequest(_Options):
-    """POST /v1/trajectories:generate and gRPC Generate."""
+class _Options(_Goals, _Settings):
+    """Goals and the settings every planning request has."""
+
+
+class GenerateOptions(_Settings):
+    """Everything of a GenerateRequest but the goals (gRPC validates those with `goal_rows`)."""
 
     num_samples: int = Field(limits.DEFAULT_NUM_SAMPLES, ge=0, le=limits.MAX_NUM_SAMPLES,
                              description="states per trajectory: 0 (none) or 2 to "
@@ -134,6 +163,10 @@ class GenerateRequest(_Options):
 
     def priority_level(self) -> Priority:
         return Priority.REALTIME if self.priority == "realtime" else Priority.BULK
+
+
+class GenerateRequest(_Goals, GenerateOptions):
+    """POST /v1/trajectories:generate and gRPC Generate."""
 
 
 class VjpRequest(_Options):

@@ -98,7 +98,11 @@ def test_vjp_with_control_cotangents_is_the_transposed_jacobian(planner):
     expected = (np.einsum("nsk,nskj->nj", cot, plan.jacobian_states)
                 + np.einsum("nsk,nskj->nj", ccot, plan.jacobian_controls))
     got = planner.vjp(GOALS, cot, refine_steps=1, control_cotangents=ccot, speed_profile=LINEAR)
-    np.testing.assert_allclose(got, expected, rtol=1e-3, atol=1e-3)
+    # Both are float32 derivatives through one Newton step, whose 3x3 solve amplifies rounding:
+    # for the third goal the batched forward mode's d arc_length / d kappa_f is 0.2 % from a
+    # float64 reference (-2.3335 against -2.3382; unbatched float32 jacfwd or jacrev: 0.07 %), so
+    # 0.5 % relative.
+    np.testing.assert_allclose(got, expected, rtol=5e-3, atol=1e-3)
     with pytest.raises(InvalidRequest) as info:
         planner.vjp(GOALS, cot, control_cotangents=ccot)
     assert info.value.field == "control_cotangents"

@@ -298,6 +298,17 @@ def test_init_places_centres_on_region_data():
     widths = [float(np.exp(np.asarray(w)[0, 0])) for w in params["log_widths"]]
     np.testing.assert_allclose(widths, [1.0 / 4.5, 1.6 / 6.0, (math.pi / 8) / (math.pi / 2), 1.0], rtol=1e-5)
     assert not np.any(np.asarray(params["weights"])) and not np.any(np.asarray(params["bias"]))
+    scaled = init_params(config, jax.random.key(8), inputs=inputs, width_factor=(4, 4, 4, 2))
+    for d, factor in enumerate((4, 4, 4, 2)):
+        np.testing.assert_allclose(np.exp(np.asarray(scaled["log_widths"][d])),
+                                   factor * np.exp(np.asarray(params["log_widths"][d])), rtol=1e-5)
+        np.testing.assert_array_equal(scaled["centres"][d], params["centres"][d])
+
+
+@pytest.mark.parametrize("width_factor", [(1, 1, 1), (1, 1, 0, 1), (1, math.nan, 1, 1)])
+def test_init_rejects_bad_width_factors(width_factor):
+    with pytest.raises(ValueError, match="width_factor"):
+        init_params(small_config(), jax.random.key(0), width_factor=width_factor)
 
 
 # ---------------------------------------------------------------------------------------------

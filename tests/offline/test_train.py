@@ -92,6 +92,8 @@ def test_bad_training_settings_are_rejected(tiny_lut):
                                                      micro_batch=200))
     with pytest.raises(InvalidRequest, match="validation_fraction"):
         train.train(tiny_lut, None, train.TrainConfig(model=TINY_MODEL, validation_fraction=1.5))
+    with pytest.raises(InvalidRequest, match="width_factor"):
+        train.train(tiny_lut, None, train.TrainConfig(model=TINY_MODEL, width_factor=(1.0, 2.0)))
 
 
 def test_evaluate_writes_its_report(trained, tmp_path, tiny_lut):

@@ -423,9 +423,10 @@ def init_params(
     *,
     inputs: Array | None = None,
     weight_std: float = 0.0,
+    width_factor: Sequence[float] | None = None,
     dtype: Any = jnp.float32,
 ) -> Params:
-    """Initial parameters: centres on the data, widths about the region size, a zero head.
+    """Initial parameters: centres on the data, widths a multiple of the region size, a zero head.
 
     Centres: with `inputs`, each region takes a random sample (without replacement) of the training
     points inside its box (split dims, half-open cells; every coordinate of the point, so
@@ -433,17 +434,17 @@ def init_params(
     drawn uniformly from the region box in the split dims and from the domain in the others.
     Without `inputs` every centre is such a uniform point. Centres are stored normalised.
 
-    Log widths: log of the cell size in normalised units for split dims (neighbouring kernels
-    overlap about one cell), log of the domain half-width in normalised units for the others
-    (0 with the default scaling: a kernel then spans the whole unsplit range, which it has to
-    cover alone). Weights: N(0, weight_std^2) (zeros by default; training solves for them).
-    Bias: zeros.
+    Log widths: log of width_factor[d] times the cell size in normalised units for split dims,
+    times the domain half-width in normalised units for the others (the half-width alone is 0
+    with the default scaling: a kernel then spans the whole unsplit range, which it has to cover
+    alone). Weights: N(0, weight_std^2) (zeros by default; training solves for them). Bias: zeros.
 
     Args:
       config: the architecture.
       key: a `jax.random` key.
       inputs: optional `(n, D)` raw training inputs.
       weight_std: standard deviation of the initial head weights.
+      width_factor: `(D,)` positive multipliers of those widths (None: all 1).
       dtype: floating dtype of every parameter.
 
     Returns:
@@ -478,6 +479,9 @@ def init_params(
         raw = jnp.where((slot < counts[:, None])[..., None], picked, raw)
 
     centres = normalise_inputs(config, raw)
+    factors = (1.0,) * n_in if width_factor is None else tuple(map(float, width_factor))
+    if len(factors) != n_in or not all(f > 0 and math.isfinite(f) for f in factors):
+        raise ValueError(f"width_factor needs {n_in} positive numbers, got {width_factor!r}")
     split = set(config.split_dims)
     log_widths = []
     for d in range(n_in):
@@ -485,7 +489,7 @@ def init_params(
             width = config.region_size[config.split_dims.index(d)] / config.input_scale[d]
         else:
             width = (config.domain_high[d] - config.domain_low[d]) / 2 / config.input_scale[d]
-        log_widths.append(jnp.full((r, k), math.log(width), dtype))
+        log_widths.append(jnp.full((r, k), math.log(factors[d] * width), dtype))
     head_shape = (r, k, n_out) if config.head == "per_region" else (k, n_out)
     bias_shape = (r, n_out) if config.head == "per_region" else (n_out,)
     return {

@@ -3,7 +3,8 @@
 Stages (each resumable from `<workdir>/checkpoint.msgpack`):
   1. data: the LUT's valid (and by default feasible) rows with kappa_f = 0 inside the model's
      domain; a seeded validation split; output normalisation from the training rows.
-  2. init: each region's centres on its own training points, widths about the region size.
+  2. init: each region's centres on its own training points, widths a multiple of the region
+     size (`width_factor`).
   3. lstsq: with centres and widths fixed, the per-region linear heads minimise
      sum_i gamma_r(x_i) |W_r phi_r(x_i) + b_r - y_i|^2 over the points near region r (ridge-
      regularised normal equations, one (K+1)-square system per region). Because the indicators
@@ -51,6 +52,11 @@ EVAL_CHUNK = 8192
 # 100 centres per region, per-region heads; see docs/accuracy.md for how it was chosen.
 BUNDLED_MODEL = irbfn.IRBFNConfig()
 BUNDLED_EPOCHS = 0
+# Kernel widths of the bundled model, per input (x, y, theta, kappa0), as multiples of the cell
+# size (split inputs) or the domain half-width (kappa0), and the ridge of its least squares: chosen
+# by set-P error on the regions set P uses (docs/accuracy.md, "Kernel widths and ridge").
+BUNDLED_WIDTH_FACTOR = (4.0, 4.0, 4.0, 2.0)
+BUNDLED_RIDGE = 1e-12
 
 
 @dataclass(frozen=True)
@@ -62,6 +68,8 @@ class TrainConfig:
       feasible_only: keep only LUT rows whose trajectory the default vehicle can follow.
       validation_fraction: share of rows held out.
       seed: for the split, centre sampling and batch order.
+      width_factor: `(D,)` kernel widths at init as multiples of the region size (see
+        `irbfn.init_params`); wide kernels fit much better, with a small ridge.
       ridge: Tikhonov term of the normal equations, relative to their mean diagonal.
       max_length_ratio: drop rows whose spiral is longer than this many times the straight
         distance (loops; where the solution map jumps between branches), None = keep all.
@@ -74,7 +82,8 @@ class TrainConfig:
     feasible_only: bool = True
     validation_fraction: float = 0.02
     seed: int = 0
-    ridge: float = 1e-7
+    width_factor: tuple[float, ...] = BUNDLED_WIDTH_FACTOR
+    ridge: float = BUNDLED_RIDGE
     max_length_ratio: float | None = None
     epochs: int = 0
     learning_rate: float = 1e-3
@@ -94,6 +103,10 @@ class TrainConfig:
         if self.batch_size < 1 or self.micro_batch < 1 or self.batch_size % self.micro_batch:
             raise InvalidRequest("batch_size must be a positive multiple of micro_batch",
                                  field="batch_size")
+        if (len(self.width_factor) != self.model.num_inputs
+                or not all(f > 0 and np.isfinite(f) for f in self.width_factor)):
+            raise InvalidRequest(f"width_factor needs {self.model.num_inputs} positive numbers",
+                                 field="width_factor")
         if not (self.learning_rate > 0 and self.ridge >= 0):
             raise InvalidRequest("learning_rate must be > 0 and ridge >= 0", field="learning_rate")
 
@@ -410,7 +423,8 @@ def train(lut_path: Path, output: Path | None, config: TrainConfig = TrainConfig
     key = jax.random.key(config.seed)
     optimizer = optax.adam(config.learning_rate)
     if state is None:
-        params = irbfn.init_params(model, key, inputs=data.x_train)
+        params = irbfn.init_params(model, key, inputs=data.x_train,
+                                   width_factor=config.width_factor)
         params = fit_heads(params, model, data.x_train, data.y_train, ridge=config.ridge,
                            progress=progress)
         log = [{"stage": "lstsq", "epoch": 0,

@@ -529,10 +529,14 @@ class Batcher:
         self._queued_requests += 1
 
     async def _wait(self, request: _Request) -> Result:
-        """Await the request's future until its deadline; withdraw it when the caller gives up."""
+        """Await the request's future; a timer at its deadline withdraws it (`_expire`), and a
+        caller that gives up withdraws it at once. One timer handle per request: cheaper on the
+        event loop than `asyncio.wait`, which builds a waiter, callbacks and a timer of its own."""
         future = request.future
+        timer = self._loop.call_later(max(0.0, request.deadline - time.monotonic()),
+                                      self._expire, request)
         try:
-            done, _ = await asyncio.wait((future,), timeout=request.deadline - time.monotonic())
+            return await future
         except asyncio.CancelledError:
             with self._cond:
                 if self._retire(request, _Outcome.CANCELLED):
@@ -541,20 +545,19 @@ class Batcher:
                 future.exception()  # settled just now; mark it retrieved so nothing warns
             future.cancel()
             raise
-        if done:
-            return future.result()
+        finally:
+            timer.cancel()
+
+    def _expire(self, request: _Request) -> None:
+        """On the event loop at the request's deadline: fail it unless it already finished (then
+        its settlement is on the way, DeadlineExceeded included when the device thread dropped it)."""
         with self._cond:
             expired_now = self._retire(request, _Outcome.EXPIRED)
             if expired_now:
                 self._expired += 1
-            outcome = request.outcome
-        if expired_now or outcome is _Outcome.EXPIRED:
-            future.cancel()
-            raise DeadlineExceeded(
-                f"the request did not finish within its deadline of {request.timeout_s:.3g} s"
-            )
-        # It finished just as the deadline passed; its settlement is already on the way.
-        return await future
+        if expired_now and not request.future.done():
+            request.future.set_exception(DeadlineExceeded(
+                f"the request did not finish within its deadline of {request.timeout_s:.3g} s"))
 
     # ---------------------------------------------------------------- bookkeeping (under the lock)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import threading
 from collections import OrderedDict
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -61,6 +62,19 @@ class Variant:
     refine_steps: int = 0
     vehicle: VehicleProfile = DEFAULT_VEHICLE
     speed_profile: profile.Kind = profile.Kind.NONE
+
+    def __hash__(self) -> int:
+        """Hash of the fields, computed once: every request looks its variant up several times."""
+        try:
+            return self.__dict__["_hash"]
+        except KeyError:
+            value = hash(tuple(getattr(self, f.name) for f in dataclasses.fields(self)))
+            object.__setattr__(self, "_hash", value)
+            return value
+
+    def __getstate__(self) -> dict:
+        """Pickles without the cached hash (an enum's hash differs between processes)."""
+        return {k: v for k, v in self.__dict__.items() if k != "_hash"}
 
     @property
     def row_width(self) -> int:

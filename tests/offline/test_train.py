@@ -86,6 +86,17 @@ def test_training_resumes_from_its_checkpoint(tiny_lut, tmp_path):
     assert fresh.log[2]["val_mse"] == pytest.approx(more.log[2]["val_mse"], rel=1e-4)
 
 
+def test_loops_are_left_out_by_length_ratio(tiny_lut):
+    def rows(ratio):
+        data = train.load_dataset(tiny_lut, train.TrainConfig(model=TINY_MODEL, max_length_ratio=ratio))
+        x, y = np.concatenate([data.x_train, data.x_val]), np.concatenate([data.y_train, data.y_val])
+        return y[:, 2] / np.hypot(x[:, 0], x[:, 1])  # arc_length / straight distance
+
+    everything, short = rows(None), rows(1.05)
+    assert everything.max() > 1.05 and short.max() <= 1.05
+    assert len(short) == int((everything <= 1.05).sum())
+
+
 def test_bad_training_settings_are_rejected(tiny_lut):
     with pytest.raises(InvalidRequest, match="batch_size"):
         train.train(tiny_lut, None, train.TrainConfig(model=TINY_MODEL, batch_size=300,

@@ -57,6 +57,9 @@ BUNDLED_EPOCHS = 0
 # by set-P error on the regions set P uses (docs/accuracy.md, "Kernel widths and ridge").
 BUNDLED_WIDTH_FACTOR = (4.0, 4.0, 4.0, 2.0)
 BUNDLED_RIDGE = 1e-12
+# Training leaves out loops, spirals longer than this many times the straight distance: where the
+# shortest solution jumps between branches, fitting across the jump spoils the neighbouring fits.
+BUNDLED_MAX_LENGTH_RATIO = 2.0
 
 
 @dataclass(frozen=True)
@@ -84,7 +87,7 @@ class TrainConfig:
     seed: int = 0
     width_factor: tuple[float, ...] = BUNDLED_WIDTH_FACTOR
     ridge: float = BUNDLED_RIDGE
-    max_length_ratio: float | None = None
+    max_length_ratio: float | None = BUNDLED_MAX_LENGTH_RATIO
     epochs: int = 0
     learning_rate: float = 1e-3
     batch_size: int = 2000

@@ -32,3 +32,29 @@ def test_evaluate_on_the_bundled_model_is_ten_times_better_than_table_ii(tmp_pat
     for axis, paper in PAPER_SET_P.items():
         assert report["set_p"]["mean"][axis] <= paper / 10, (axis, report["set_p"]["mean"])
     assert "set P mean" in capsys.readouterr().err
+
+
+def test_dense_and_sparse_forms_agree_on_the_bundled_model_in_float64():
+    """The sparse form drops regions whose indicator is below ~3e-7; with the bundled heads that
+    changes the outputs by < 1e-5 relative. (In float32 both forms round at ~1e-3 where the wide
+    kernels' heads have large weights; docs/accuracy.md.)"""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from trajgen.model import irbfn
+
+    config, params, _ = load_model(bundled_model_dir())
+    rng = np.random.default_rng(5)
+    low, high = np.array(config.domain_low), np.array(config.domain_high)
+    inputs = rng.uniform(low, high, (300, 4))
+    corners = rng.integers(0, 2, (60, 4))
+    inputs[:60] = np.where(corners, high, low)  # corners of the domain
+    inputs[60:120, 0] = rng.choice([low[0], high[0]], 60)  # faces
+    with jax.enable_x64(True):
+        p64 = jax.tree.map(lambda a: jnp.asarray(np.asarray(a), jnp.float64), params)
+        dense = jax.jit(lambda x: irbfn.apply_dense(p64, config, x))
+        for chunk in np.array_split(inputs, 6):
+            x = jnp.asarray(chunk)
+            d, s = np.asarray(dense(x)), np.asarray(irbfn.apply_sparse(p64, config, x))
+            assert np.all(np.abs(d - s) <= 1e-5 * np.maximum(np.abs(d), 1.0))

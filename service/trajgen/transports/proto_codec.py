@@ -27,11 +27,14 @@ def _varint(value: int) -> bytes:
 
 
 class _Row:
-    """Fills one `(n, L)` uint8 buffer, column block by column block, with the wire bytes of n
-    messages of the same length (each a column of per-message values between constant bytes)."""
+    """Fills one buffer: `prefix`, then `(n, L)` uint8 rows, column block by column block, with the
+    wire bytes of n messages of the same length (each a column of per-message values between
+    constant bytes)."""
 
-    def __init__(self, n: int, length: int) -> None:
-        self.buffer = np.empty((n, length), np.uint8)
+    def __init__(self, n: int, length: int, prefix: bytes = b"") -> None:
+        self.whole = np.empty(len(prefix) + n * length, np.uint8)
+        self.whole[:len(prefix)] = np.frombuffer(prefix, np.uint8)
+        self.buffer = self.whole[len(prefix):].reshape(n, length)
         self.at = 0
 
     def constant(self, data: bytes) -> None:
@@ -42,6 +45,13 @@ class _Row:
         """`(n, w)` uint8 per-message bytes."""
         self.buffer[:, self.at:self.at + values.shape[1]] = values
         self.at += values.shape[1]
+
+    def floats(self, values: np.ndarray) -> None:
+        """`(n, w)` float32 per-message values, little-endian, written straight from `values`
+        (any strides)."""
+        width = 4 * values.shape[1]
+        self.buffer[:, self.at:self.at + width].view("<f4")[...] = values
+        self.at += width
 
     def fixed32_fields(self, values: np.ndarray) -> None:
         """`(n, k)` floats as fields 1..k of wire type fixed32 (a float each)."""
@@ -56,14 +66,14 @@ def _tag(field: int, length: int) -> bytes:
     return bytes([(field << 3) | 2]) + _varint(length)
 
 
-def _trajectories_wire(plan: Any, with_states: bool) -> bytes:
+def _trajectories_wire(plan: Any, with_states: bool, prefix: bytes = b"") -> bytes:
     """GenerateResponse.trajectories (field 2) of a plain plan as wire bytes, built with numpy.
 
     The message-by-message encoder costs about 10 us per trajectory in Python, as much as
     planning it; every Trajectory of a plan without Jacobians or a profile has the same length
-    (S fixed per request), so its bytes are columns of one `(n, L)` array, written in place.
-    Parsed, they are the same message `encode_plan`'s generic path builds (tests/transports
-    check it).
+    (S fixed per request), so its bytes are columns of one `(n, L)` array, written in place
+    after `prefix`. Parsed, they are the same message `encode_plan`'s generic path builds
+    (tests/transports check it).
     """
     n = plan.params.shape[0]
     samples = plan.states.shape[1] if with_states else 0
@@ -73,16 +83,15 @@ def _trajectories_wire(plan: Any, with_states: bool) -> bytes:
     if with_states:
         body += len(_tag(2, states_body)) + states_body
     head = _tag(2, body)
-    row = _Row(n, len(head) + body)
+    row = _Row(n, len(head) + body, prefix)
     row.constant(head)
     row.constant(_tag(1, 25))
     row.fixed32_fields(plan.params)
     if with_states:
         row.constant(_tag(2, states_body))
-        columns = np.ascontiguousarray(plan.states.transpose(0, 2, 1), "<f4")  # (n, 5, S)
-        for k in range(5):
+        for k in range(5):  # the states' columns s, x, y, theta, kappa, each packed
             row.constant(_tag(k + 1, column_field))
-            row.column(columns[:, k].view(np.uint8))
+            row.floats(plan.states[:, :, k])
     row.constant(_tag(3, 15))
     row.fixed32_fields(plan.endpoint_error)
     flags = np.stack([plan.in_domain, plan.feasible, plan.converged], axis=1).astype(np.uint8)
@@ -90,7 +99,7 @@ def _trajectories_wire(plan: Any, with_states: bool) -> bytes:
         row.constant(bytes([field << 3]))
         row.column(flags[:, i:i + 1])
     assert row.at == row.buffer.shape[1]
-    return row.buffer.tobytes()
+    return row.whole.tobytes()
 
 
 def _response_head(plan: Any, timing: Any, model: dict[str, str], request_id: int,
@@ -123,7 +132,7 @@ def serialize_plan(plan: Any, timing: Any, model: dict[str, str], request_id: in
                            generic=True).SerializeToString()
     head = _response_head(plan, timing, model, request_id, states_bytes)
     with_states = head.num_samples > 0 and not states_bytes
-    return head.SerializeToString() + _trajectories_wire(plan, with_states)
+    return _trajectories_wire(plan, with_states, prefix=head.SerializeToString())
 
 
 def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, *,

@@ -166,16 +166,18 @@ def _report(rows: list[dict], seconds: float, started: str, took: float) -> str:
              "| path | goals/request | clients | requests/s | goals/s | of in-process | p50 ms "
              "| p99 ms | rejected (429) |", "|---|---|---|---|---|---|---|---|---|"]
     lines += [_row(r, local[(r["size"], r["clients"])]) for r in rows]
-    shares = [r["rate"] / local[(r["size"], r["clients"])] for r in rows
-              if r["size"] == 500 and r["path"].startswith("gRPC")]
-    best = [r["rate"] / local[(r["size"], r["clients"])] for r in rows
-            if r["size"] == 500 and r["path"] == "gRPC float32 bytes"]
-    if shares:
-        verdict = "PASS" if min(best or shares) >= TARGET_SHARE else "MISS"
-        lines += ["", f"gRPC 500-goal requests with states: {min(shares):.0%}-{max(shares):.0%} "
-                  f"of the in-process rate (float32 states: {min(best):.0%}-{max(best):.0%}); "
-                  f"target >= {TARGET_SHARE:.0%} (float32 states, every client count): "
-                  f"**{verdict}**."]
+    def shares(path: str) -> list[float]:
+        return [r["rate"] / local[(r["size"], r["clients"])] for r in rows
+                if r["size"] == 500 and r["path"] == path]
+
+    for path, states in (("gRPC float32 bytes", "float32 bytes states"),
+                         ("gRPC", "packed states (per trajectory)")):
+        if shares(path):
+            low, high = min(shares(path)), max(shares(path))
+            verdict = "PASS" if low >= TARGET_SHARE else "MISS"
+            lines += ["", f"gRPC 500-goal requests with {states}: {low:.0%}-{high:.0%} of the "
+                      f"in-process rate over the client counts; target >= {TARGET_SHARE:.0%} at "
+                      f"every client count: **{verdict}**."]
     return "\n".join(lines) + "\n"
 
 

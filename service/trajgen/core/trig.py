@@ -16,7 +16,7 @@ radians. Beyond that the reduction loses digits like any Cody-Waite scheme, but 
 from __future__ import annotations
 
 import math
-from decimal import Decimal, getcontext
+from decimal import Decimal, localcontext
 
 import jax
 import jax.numpy as jnp
@@ -24,23 +24,23 @@ import numpy as np
 
 Array = jax.Array
 
-getcontext().prec = 60
-_HALF_PI = Decimal("1.5707963267948966192313216916397514420985846996875529104874722961539")
+_HALF_PI = "1.5707963267948966192313216916397514420985846996875529104874722961539"
 
 
-def _split(value: Decimal, bits: int, parts: int) -> tuple[float, ...]:
-    """`value` as `parts` floats, each but the last rounded to `bits` significant bits."""
+def _split(value: str, bits: int, parts: int) -> tuple[float, ...]:
+    """The decimal `value` as `parts` floats, each but the last rounded to `bits` significant
+    bits (exact in 60-digit decimal arithmetic), summing to it to float precision of the last."""
     out = []
-    rest = value
-    for i in range(parts):
-        if i == parts - 1:
-            out.append(float(rest))
-            break
-        _, exponent = math.frexp(float(rest))
-        scale = Decimal(2) ** (bits - exponent)
-        head = (rest * scale).to_integral_value() / scale
-        out.append(float(head))
-        rest -= head
+    with localcontext() as context:
+        context.prec = 60
+        rest = Decimal(value)
+        for _ in range(parts - 1):
+            _, exponent = math.frexp(float(rest))
+            scale = Decimal(2) ** (bits - exponent)
+            head = (rest * scale).to_integral_value() / scale
+            out.append(float(head))
+            rest -= head
+        out.append(float(rest))
     return tuple(out)
 
 
@@ -95,7 +95,8 @@ def sincos(theta: Array) -> tuple[Array, Array]:
 
 
 @sincos.defjvp
-def _sincos_jvp(primals: tuple[Array], tangents: tuple[Array]) -> tuple[tuple[Array, Array], tuple[Array, Array]]:
+def _sincos_jvp(primals: tuple[Array], tangents: tuple[Array]
+                ) -> tuple[tuple[Array, Array], tuple[Array, Array]]:
     (theta,), (d_theta,) = primals, tangents
     s, c = sincos(theta)
     return (s, c), (c * d_theta, -s * d_theta)

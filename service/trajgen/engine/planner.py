@@ -10,10 +10,10 @@ function returns the controls and dynamic-limit flags too (`trajgen.core.profile
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import threading
 from collections import OrderedDict
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple

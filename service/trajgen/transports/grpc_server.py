@@ -65,8 +65,8 @@ def _timeout_ms(message: Any, context: grpc.aio.ServicerContext) -> float | None
 
 def generate_options_dict(message: pb.GenerateRequest,
                           context: grpc.aio.ServicerContext) -> dict[str, Any]:
-    """A GenerateRequest but its goals as the REST body it means (validated by
-    schema.GenerateOptions)."""
+    """The fields of a GenerateRequest other than its goals, as the REST body would give them
+    (validated by schema.GenerateOptions; the goals by schema.goal_rows)."""
     data: dict[str, Any] = {"jacobians": message.jacobians,
                             "refine_steps": message.refine_steps,
                             "priority": _PRIORITY.get(message.priority, str(message.priority))}

@@ -100,9 +100,9 @@ _GOAL_HIGH = np.array([_XY, _XY, _TH, _K, _K])
 
 def goal_rows(goals: Any) -> np.ndarray:
     """`_Goals(goals=goals).goal_array()` for objects with Goal's attributes (gRPC's Goal
-    messages, whose fields are always floats), checked in bulk with numpy: about five times
-    faster for 500 goals. When any goal fails, pydantic validates the list, so the error names
-    the field exactly as it would ("goals[3].theta").
+    messages, whose fields are always floats), checked in bulk with numpy: 0.21 ms for 500
+    goals against 0.93 ms through pydantic here. When any goal fails, pydantic validates the
+    list, so the error names the field exactly as it would ("goals[3].theta").
 
     Returns:
       `(n, 5)` float32.

@@ -479,9 +479,7 @@ def init_params(
         raw = jnp.where((slot < counts[:, None])[..., None], picked, raw)
 
     centres = normalise_inputs(config, raw)
-    factors = (1.0,) * n_in if width_factor is None else tuple(map(float, width_factor))
-    if len(factors) != n_in or not all(f > 0 and math.isfinite(f) for f in factors):
-        raise ValueError(f"width_factor needs {n_in} positive numbers, got {width_factor!r}")
+    factors = width_factors(config, width_factor)
     split = set(config.split_dims)
     log_widths = []
     for d in range(n_in):
@@ -498,6 +496,21 @@ def init_params(
         "weights": weight_std * jax.random.normal(k_weights, head_shape, dtype),
         "bias": jnp.zeros(bias_shape, dtype),
     }
+
+
+def width_factors(config: IRBFNConfig, width_factor: Sequence[float] | None) -> tuple[float, ...]:
+    """`(D,)` kernel-width multipliers for `init_params` (None: all 1).
+
+    Raises:
+      ValueError: not D positive finite numbers.
+    """
+    if width_factor is None:
+        return (1.0,) * config.num_inputs
+    factors = tuple(map(float, width_factor))
+    if len(factors) != config.num_inputs or not all(f > 0 and math.isfinite(f) for f in factors):
+        raise ValueError(f"width_factor needs {config.num_inputs} positive numbers, got "
+                         f"{width_factor!r}")
+    return factors
 
 
 def _region_of(config: IRBFNConfig, x: Array) -> Array:

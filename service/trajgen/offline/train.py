@@ -106,10 +106,10 @@ class TrainConfig:
         if self.batch_size < 1 or self.micro_batch < 1 or self.batch_size % self.micro_batch:
             raise InvalidRequest("batch_size must be a positive multiple of micro_batch",
                                  field="batch_size")
-        if (len(self.width_factor) != self.model.num_inputs
-                or not all(f > 0 and np.isfinite(f) for f in self.width_factor)):
-            raise InvalidRequest(f"width_factor needs {self.model.num_inputs} positive numbers",
-                                 field="width_factor")
+        try:
+            irbfn.width_factors(self.model, self.width_factor)
+        except (TypeError, ValueError) as exc:
+            raise InvalidRequest(str(exc), field="width_factor") from None
         if not (self.learning_rate > 0 and self.ridge >= 0):
             raise InvalidRequest("learning_rate must be > 0 and ridge >= 0", field="learning_rate")
 

@@ -75,6 +75,7 @@ def test_soak_at_80_percent_has_bounded_memory_and_steady_latency():
     refused = [o for o in outcomes if o.code == "UNAVAILABLE"]
     assert all("RST_STREAM" in o.detail for o in refused), refused[:3]
     turned_away = 1 - len(phase.ok()) / len(outcomes)
-    assert turned_away <= MAX_TURNED_AWAY, codes
+    assert turned_away <= MAX_TURNED_AWAY, (f"capacity {capacity:.0f}/s, offered {rate:.0f}/s",
+                                            codes, rows)
     assert growth < MAX_RSS_GROWTH_MB, samples
     assert all(row["ok"] > 0 for row in rows), rows  # served throughout, no stall

@@ -172,8 +172,9 @@ def _report(rows: list[dict], seconds: float, started: str, took: float) -> str:
 
     for path, states in (("gRPC float32 bytes", "float32 bytes states"),
                          ("gRPC", "packed states (per trajectory)")):
-        if shares(path):
-            low, high = min(shares(path)), max(shares(path))
+        found = shares(path)
+        if found:
+            low, high = min(found), max(found)
             verdict = "PASS" if low >= TARGET_SHARE else "MISS"
             lines += ["", f"gRPC 500-goal requests with {states}: {low:.0%}-{high:.0%} of the "
                       f"in-process rate over the client counts; target >= {TARGET_SHARE:.0%} at "

@@ -91,7 +91,12 @@ class _Goals(BaseModel):
 
     def goal_array(self) -> np.ndarray:
         """`(n, 5)` float32 rows (x, y, theta, kappa0, kappa_f)."""
-        return np.array([(g.x, g.y, g.theta, g.kappa0, g.kappa_f) for g in self.goals], np.float32)
+        return np.array(_goal_tuples(self.goals), np.float32)
+
+
+def _goal_tuples(goals: Any) -> list[tuple[float, ...]]:
+    """(x, y, theta, kappa0, kappa_f) of each object with Goal's attributes."""
+    return [(g.x, g.y, g.theta, g.kappa0, g.kappa_f) for g in goals]
 
 
 # Goal's bounds in the order of goal_array's columns, for goal_rows.
@@ -108,7 +113,7 @@ def goal_rows(goals: Any) -> np.ndarray:
       `(n, 5)` float32.
     """
     goals = list(goals)
-    rows = np.array([(g.x, g.y, g.theta, g.kappa0, g.kappa_f) for g in goals], np.float64)
+    rows = np.array(_goal_tuples(goals), np.float64)
     if (1 <= len(goals) <= limits.MAX_GOALS_PER_REQUEST
             and np.all(np.abs(rows) <= _GOAL_HIGH)):  # NaN and inf fail
         return rows.astype(np.float32)
@@ -166,7 +171,8 @@ class GenerateOptions(_Settings):
 
 
 class GenerateRequest(_Goals, GenerateOptions):
-    """POST /v1/trajectories:generate and gRPC Generate."""
+    """POST /v1/trajectories:generate (gRPC Generate validates the same fields as GenerateOptions
+    and `goal_rows`)."""
 
 
 class VjpRequest(_Options):

@@ -253,8 +253,12 @@ def position(params: Array, s: Array) -> Array:
     return jnp.stack([(cos * w).sum(-1), (sin * w).sum(-1)], -1) * scale
 
 
-def _gap_nodes(num_samples: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """Quadrature nodes per gap between `num_samples` equally spaced samples on [0, 1]."""
+def gap_nodes(num_samples: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Quadrature nodes per gap between `num_samples` equally spaced samples on [0, 1].
+
+    Returns:
+      nodes, weights `(num_samples - 1, per_gap)` (u in [0, 1] and weights summing to 1), per_gap.
+    """
     gaps = num_samples - 1
     per_gap = max(MIN_NODES_PER_GAP, math.ceil(ENDPOINT_PANELS * GAUSS_ORDER / gaps))
     nodes, weights = _composite_nodes(np.linspace(0.0, 1.0, num_samples), per_gap)
@@ -278,7 +282,7 @@ def sample_states(params: Array, num_samples: int) -> Array:
     dtype = params.dtype
     sf = _arc_length(params)
     u_samples = jnp.linspace(0.0, 1.0, num_samples, dtype=dtype)
-    nodes, weights, _ = _gap_nodes(num_samples)
+    nodes, weights, _ = gap_nodes(num_samples)
     theta_nodes = _heading_at_u(params, jnp.asarray(nodes, dtype=dtype))  # (gaps, per_gap)
     w = jnp.asarray(weights, dtype=dtype)
     sin, cos = sincos(theta_nodes)

@@ -56,6 +56,14 @@ def _series(first_power: int, count: int) -> list[float]:
     return [(-1.0) ** (i + 1) / math.factorial(first_power + 2 * i) for i in range(count)]
 
 
+def reduction_constants(dtype: object) -> tuple[tuple[float, ...], list[float], list[float]]:
+    """What `sincos` computes with for float32 or float64 (the native kernels take the same):
+    pi/2 in three parts, and the coefficients of (sin r - r) / r^3 and (cos r - 1) / r^2 in r^2."""
+    dtype = np.dtype(dtype)
+    sin_terms, cos_terms = _TERMS[dtype]
+    return _HALF_PI_PARTS[dtype], _series(3, sin_terms), _series(2, cos_terms)
+
+
 def _horner(r2: Array, coefficients: list[float]) -> Array:
     acc = jnp.full_like(r2, coefficients[-1])
     for c in coefficients[-2::-1]:
@@ -75,15 +83,15 @@ def sincos(theta: Array) -> tuple[Array, Array]:
     dtype = np.dtype(theta.dtype)
     if dtype not in _HALF_PI_PARTS:
         return jnp.sin(theta), jnp.cos(theta)
+    half_pi_parts, sin_series, cos_series = reduction_constants(dtype)
     k = jnp.round(theta * (2.0 / math.pi))
     r = theta
-    for part in _HALF_PI_PARTS[dtype]:
+    for part in half_pi_parts:
         r = r - k * part
     r = jnp.clip(r, -math.pi / 4 - 1e-3, math.pi / 4 + 1e-3)  # keeps garbage bounded past the range
     r2 = r * r
-    sin_terms, cos_terms = _TERMS[dtype]
-    s = r + r * r2 * _horner(r2, _series(3, sin_terms))
-    c = 1.0 + r2 * _horner(r2, _series(2, cos_terms))
+    s = r + r * r2 * _horner(r2, sin_series)
+    c = 1.0 + r2 * _horner(r2, cos_series)
     # Quadrant from k mod 4; the clip keeps the int cast defined for huge or non-finite k.
     quadrant = jnp.clip(k, -2.0**30, 2.0**30).astype(jnp.int32) & 3
     odd = (quadrant & 1) == 1

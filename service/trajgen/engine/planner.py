@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from trajgen import native
 from trajgen.core import profile, solver, spiral
 from trajgen.engine.controls import SpeedProfile, columns_for, kind_of, widen
 from trajgen.errors import InvalidRequest
@@ -39,9 +40,12 @@ from trajgen.limits import (
 )
 from trajgen.model import irbfn
 from trajgen.model.artifact import bundled_model_dir, load_model
-from trajgen.model.predict import model_inputs, predict_params
+from trajgen.model.predict import model_inputs, predict_params, serving_weights
 
 Array = jax.Array
+# Planner(kernels=...): "auto" = the native CPU kernels when they are built and the backend is the
+# CPU, else pure JAX; "native" = the kernels or an error; "jax" = pure JAX.
+KERNEL_CHOICES = ("auto", "native", "jax")
 
 
 @dataclass(frozen=True)
@@ -150,11 +154,25 @@ def _goal_params(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Vari
     return params
 
 
+def uses_native(weights: irbfn.Params | native.NetTables) -> bool:
+    """Whether these serving weights run on the native kernels (`serving_weights`): then the
+    states are sampled by the native kernel too."""
+    return isinstance(weights, native.NetTables)
+
+
+def _states_fn(weights: irbfn.Params | native.NetTables):
+    """`(params (..., 5), num_samples) -> (..., S, 5)`: the sampler that goes with the weights."""
+    if uses_native(weights):
+        return native.sample_states
+    return lambda params, num: jnp.vectorize(lambda p: spiral.sample_states(p, num),
+                                             signature="(5)->(s,5)")(params)
+
+
 def _trajectory(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Variant,
                 goal: Array) -> tuple[Array, Array]:
     """One goal `(5,)` -> params `(5,)` and states `(S, 5)` (S = max(num_samples, 2))."""
     params = _goal_params(config, weights, variant, goal)
-    return params, spiral.sample_states(params, max(variant.num_samples, 2))
+    return params, _states_fn(weights)(params, max(variant.num_samples, 2))
 
 
 def controls_fn(variant: Variant):
@@ -184,8 +202,17 @@ def _profile_outputs(variant: Variant, params: Array, profile_rows: Array,
         # The controls depend on the goal through the params only (the row's numbers are fixed).
         _, by_params = jax.vmap(lambda p, q: value_and_jacobian(
             lambda pp: controls_of(pp, q)[:s])(p))(params, profile_rows)
-        out["jacobian_controls"] = jnp.einsum("nsij,njk->nsik", by_params, jacobian_params)
+        out["jacobian_controls"] = chain_jacobians(by_params, jacobian_params)
     return out
+
+
+def chain_jacobians(outer: Array, inner: Array) -> Array:
+    """The chain rule per row: `outer (n, S, i, j)` times `inner (n, j, k)` -> `(n, S, i, k)`.
+
+    Written as j broadcast products summed, not as an einsum: XLA:CPU turns the einsum into n tiny
+    batched matrix products, about 7x slower for (512, 100, 4, 5) x (512, 5, 5).
+    """
+    return sum(outer[..., j, None] * inner[:, None, None, j, :] for j in range(outer.shape[-1]))
 
 
 def value_and_jacobian(fn):
@@ -232,24 +259,26 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
         goals = rows[:, :width]
         params_of = functools.partial(_goal_params, config, weights, variant)
         num_states = max(variant.num_samples, 2)
-
-        def states_of(params: Array) -> Array:
-            return spiral.sample_states(params, num_states)
+        states_of = _states_fn(weights)
 
         out: dict[str, Array] = {}
         if variant.jacobians:
             # Chain rule through the params: d states/d goal = d states/d params . d params/d goal,
             # each factor by forward mode with its primal, cheaper than differentiating the
             # composition as one function (its tangents carry the network and the sampling).
-            # (The states' primal below is the same computation as in the jvp: XLA shares it.)
             params, jacobian_params = jax.vmap(value_and_jacobian(params_of))(goals)
-            _, by_params = jax.vmap(value_and_jacobian(
-                lambda p: states_of(p)[: variant.num_samples, 1:5]))(params)
+            if uses_native(weights):  # states and d states / d params from one kernel call
+                states, by_params = native.sample_states_and_jacobian(params, num_states)
+            else:  # (the states' primal is the same computation as in the jvp: XLA shares it)
+                _, by_params = jax.vmap(value_and_jacobian(
+                    lambda p: states_of(p, num_states)[:, 1:5]))(params)
+                states = states_of(params, num_states)
+            by_params = by_params[:, : variant.num_samples]
             out["jacobian_params"] = jacobian_params
-            out["jacobian_states"] = jnp.einsum("nsij,njk->nsik", by_params, jacobian_params)
+            out["jacobian_states"] = chain_jacobians(by_params, jacobian_params)
         else:
             params = jax.vmap(params_of)(goals)
-        states = jax.vmap(states_of)(params)
+            states = states_of(params, num_states)
         endpoint_error = jnp.abs(states[:, -1, 1:4] - goals[:, :3])
         out.update({
             "params": params,
@@ -327,9 +356,24 @@ class Planner:
     """Generate trajectories with a trained IRBFN (the in-process API of the service)."""
 
     def __init__(self, config: irbfn.IRBFNConfig, weights: irbfn.Params, metadata: dict[str, Any],
-                 *, buckets: tuple[int, ...] = BUCKET_SIZES, path: Path | None = None) -> None:
+                 *, buckets: tuple[int, ...] = BUCKET_SIZES, path: Path | None = None,
+                 kernels: str = "auto") -> None:
+        """Args: kernels, one of KERNEL_CHOICES (see there). Raises ValueError for "native" where
+        the kernels are not available (not built, another backend, a shared-head model)."""
+        if kernels not in KERNEL_CHOICES:
+            raise ValueError(f"kernels must be one of {KERNEL_CHOICES}, got {kernels!r}")
         self.config = config
         self.weights = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), weights)
+        why_not = native.unavailable_reason()
+        if why_not is None and jax.default_backend() != "cpu":
+            why_not = f"they are CPU kernels and the backend is {jax.default_backend()}"
+        if why_not is None and config.head != "per_region":
+            why_not = f"they cover per-region heads only, not {config.head!r}"
+        if kernels == "native" and why_not is not None:
+            raise ValueError(f"kernels='native', but the native kernels are unavailable: {why_not}")
+        self.native = kernels != "jax" and why_not is None
+        # What the compiled functions take: the params dict, or the native kernel's tables.
+        self.serving_weights = serving_weights(config, self.weights, use_native=self.native)
         self.metadata = metadata
         self.buckets = tuple(sorted(buckets))
         self.path = path
@@ -394,7 +438,8 @@ class Planner:
         padded = _pad_rows(rows, size, edge=True)
         fn = self._compiled(variant, lambda: build_plan_fn(self.config, variant))
         before = fn._cache_size()
-        out = fn(self.weights, jnp.asarray(padded, jnp.float32))
+        # numpy in: jit puts it on the device faster than a jnp.asarray first would (~0.15 ms).
+        out = fn(self.serving_weights, np.ascontiguousarray(padded, np.float32))
         if fn._cache_size() != before:
             self.compiles += 1
         return {k: np.asarray(v)[:n] for k, v in out.items()}, size
@@ -498,6 +543,6 @@ class Planner:
         for i in range(0, len(rows), step):
             size = bucket_for(min(step, len(rows) - i), self.buckets)
             chunk = [_pad_rows(a[i:i + step], size, edge=k == 0) for k, a in enumerate(args)]
-            grads = fn(self.weights, *chunk)
+            grads = fn(self.serving_weights, *chunk)
             out.append(np.asarray(grads)[: min(step, len(rows) - i)])
         return np.concatenate(out)

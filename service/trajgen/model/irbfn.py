@@ -719,6 +719,25 @@ def apply_sparse(params: Params, config: IRBFNConfig, x: Array) -> Array:
     return denormalise_outputs(config, y).reshape(*lead, config.num_outputs)
 
 
+def apply_sparse_with(config: IRBFNConfig, x: Array, region_outputs: Any) -> Array:
+    """`apply_sparse` with each neighbour region's head computed by `region_outputs` (for example
+    the native kernel, `trajgen.native.region_outputs`); per-region heads only.
+
+    Args:
+      config: the architecture.
+      x: `(..., D)` raw inputs.
+      region_outputs: `(xn (n, D) normalised, regions (n, P)) -> (n, P, O)`, each region's head
+        output (bias included) in normalised output units.
+
+    Returns:
+      `(..., O)` outputs in raw units.
+    """
+    x2, lead = _as_rows(config, x)
+    regions, gamma = neighbour_regions(config, x2)
+    y = jnp.einsum("np,npo->no", gamma, region_outputs(normalise_inputs(config, x2), regions))
+    return denormalise_outputs(config, y).reshape(*lead, config.num_outputs)
+
+
 def in_domain(config: IRBFNConfig, x: Array) -> Array:
     """Whether every input lies in [domain_low, domain_high] (inclusive, DOMAIN_TOLERANCE relative).
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from trajgen import native
 from trajgen.limits import GOAL_COLUMNS, PARAM_COLUMNS
 from trajgen.model import irbfn
 
@@ -16,18 +17,41 @@ def model_inputs(config: irbfn.IRBFNConfig, goals: Array) -> Array:
     return goals[:, jnp.array([GOAL_COLUMNS.index(name) for name in config.input_names])]
 
 
-def predict_params(config: irbfn.IRBFNConfig, params: irbfn.Params, goals: Array) -> Array:
+def serving_weights(config: irbfn.IRBFNConfig, params: irbfn.Params, *, use_native: bool
+                    ) -> irbfn.Params | native.NetTables:
+    """What `predict_params` takes: the params dict (pure JAX) or the native kernel's tables.
+
+    Raises:
+      ValueError: use_native for a model the kernel does not cover (a shared head).
+    """
+    if not use_native:
+        return params
+    if config.head != "per_region":
+        raise ValueError(f"the native kernel covers per-region heads only, not {config.head!r}")
+    return native.net_tables(params)
+
+
+def predict_params(config: irbfn.IRBFNConfig, params: irbfn.Params | native.NetTables,
+                   goals: Array) -> Array:
     """Trajectory parameters predicted for goals (sparse form).
 
     The boundary curvatures come from the goal (kappa0, and kappa3 = kappa_f) unless the model
     predicts them; the other parameters come from the network.
 
     Args:
+      params: the params dict (`irbfn.apply_sparse`), or `native.NetTables` (the native kernel,
+        `irbfn.apply_sparse_with`; see `serving_weights`).
       goals: `(n, 5)` rows (x, y, theta, kappa0, kappa_f).
     Returns:
       `(n, 5)` (kappa0, kappa1, kappa2, kappa3, arc_length), the dtype of `goals`.
     """
-    outputs = irbfn.apply_sparse(params, config, model_inputs(config, goals)).astype(goals.dtype)
+    inputs = model_inputs(config, goals)
+    if isinstance(params, native.NetTables):
+        outputs = irbfn.apply_sparse_with(
+            config, inputs, lambda xn, regions: native.region_outputs(xn, regions, params))
+    else:
+        outputs = irbfn.apply_sparse(params, config, inputs)
+    outputs = outputs.astype(goals.dtype)
     columns = {"kappa0": goals[:, 3], "kappa3": goals[:, 4]}
     for i, name in enumerate(config.output_names):
         columns[name] = outputs[:, i]

@@ -1,0 +1,250 @@
+"""CPU kernels for the serving path, as XLA custom calls, with exact forward-mode derivatives.
+
+Two functions of the serving path run poorly under XLA:CPU: the sparse IRBFN, whose lowering gathers
+every neighbour region's tables into new arrays, and the sampled states, whose cumulative sum over
+a short axis becomes a reduce-window. `kernels.cc` computes both in plain loops, built by setup.py
+into `_kernels*.so` and registered here with `jax.ffi`. The pure-JAX functions stay the definition:
+`irbfn.apply_sparse` and `spiral.sample_states`; tests/native checks that these agree with them,
+values and Jacobians, in float32 and float64.
+
+Both functions are jittable and vmappable. Their Jacobians come from the kernels (a second handler
+that also returns d outputs / d inputs), wrapped in `jax.custom_jvp`, so `jax.jvp`, `jax.jacfwd`,
+`jax.vjp` and `jax.grad` with respect to the inputs work. The tables (the network's weights, the
+quadrature nodes) are constants here: differentiating with respect to them raises, and training
+uses `irbfn.apply_sparse`.
+
+`available()` says whether the library was built and loaded; without it (no C++ compiler when the
+package was installed, or a backend other than the CPU) the planner uses the pure-JAX functions.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import importlib.machinery
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.custom_derivatives import SymbolicZero
+
+from trajgen.core import spiral, trig
+
+Array = jax.Array
+
+_TARGETS = {
+    # (kernel, with jacobian, dtype) -> FFI target name, the C symbol in kernels.cc
+    ("irbfn", False, np.dtype(np.float32)): "TrajgenIrbfnF32",
+    ("irbfn", False, np.dtype(np.float64)): "TrajgenIrbfnF64",
+    ("irbfn", True, np.dtype(np.float32)): "TrajgenIrbfnJacF32",
+    ("irbfn", True, np.dtype(np.float64)): "TrajgenIrbfnJacF64",
+    ("spiral", False, np.dtype(np.float32)): "TrajgenSpiralF32",
+    ("spiral", False, np.dtype(np.float64)): "TrajgenSpiralF64",
+    ("spiral", True, np.dtype(np.float32)): "TrajgenSpiralJacF32",
+    ("spiral", True, np.dtype(np.float64)): "TrajgenSpiralJacF64",
+}
+_ABI = 1  # kernels.cc's trajgen_native_abi()
+
+
+def library_path() -> Path | None:
+    """The built kernel library next to this file, or None when it was not built."""
+    here = Path(__file__).resolve().parent
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        candidate = here / f"_kernels{suffix}"
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+@functools.cache
+def _load() -> str | None:
+    """Loads and registers the kernels once; returns None on success, else why they are missing."""
+    path = library_path()
+    if path is None:
+        return "the kernel library was not built (setup.py needs a C++ compiler at install time)"
+    try:
+        lib = ctypes.CDLL(str(path))
+        if lib.trajgen_native_abi() != _ABI:
+            return f"{path.name} is from another version of trajgen (reinstall the package)"
+        for name in _TARGETS.values():
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+    except (OSError, AttributeError) as exc:
+        return f"{path.name} could not be loaded: {exc}"
+    return None
+
+
+def available() -> bool:
+    """Whether the kernels are built and registered (they run on the CPU backend only)."""
+    return _load() is None
+
+
+def unavailable_reason() -> str | None:
+    """Why `available()` is False, or None."""
+    return _load()
+
+
+def _call(kernel: str, jacobian: bool, dtype: Any, results: list[jax.ShapeDtypeStruct], *args,
+          **attrs):
+    reason = _load()
+    if reason is not None:
+        raise RuntimeError(f"trajgen's native kernels are unavailable: {reason}")
+    target = _TARGETS[(kernel, jacobian, np.dtype(dtype))]
+    fn = jax.ffi.ffi_call(target, results if jacobian else results[0], vmap_method="expand_dims")
+    return fn(*args, **attrs)
+
+
+def _require_zero_tangents(tangents, what: str) -> None:
+    if any(not isinstance(t, SymbolicZero) for t in tangents):
+        raise NotImplementedError(f"trajgen.native differentiates with respect to the {what} "
+                                  "only; use the pure-JAX function to differentiate the rest")
+
+
+# ---------------------------------------------------------------------------------------------
+# Sparse IRBFN
+
+
+class NetTables(NamedTuple):
+    """The sparse IRBFN's weights in the kernel's layout (centres along the last axis).
+
+    Attributes:
+      centres: `(R, D, K)`.
+      inv_widths: `(R, D, K)` exp(-log_width).
+      weights: `(R, O, K)` the per-region linear heads.
+      bias: `(R, O)`.
+    """
+
+    centres: Array
+    inv_widths: Array
+    weights: Array
+    bias: Array
+
+
+def net_tables(params: dict[str, Any]) -> NetTables:
+    """`NetTables` from an IRBFN params dict with per-region heads (`irbfn.param_shapes`)."""
+    return NetTables(
+        centres=jnp.stack([jnp.asarray(c) for c in params["centres"]], axis=1),
+        inv_widths=jnp.stack([jnp.exp(-jnp.asarray(w)) for w in params["log_widths"]], axis=1),
+        weights=jnp.moveaxis(jnp.asarray(params["weights"]), -1, 1),
+        bias=jnp.asarray(params["bias"]),
+    )
+
+
+def _net_attrs(tables: NetTables, regions: Array) -> dict[str, np.int64]:
+    num_regions, inputs, centres = tables.centres.shape[-3:]
+    return {"inputs": np.int64(inputs), "outputs": np.int64(tables.bias.shape[-1]),
+            "centres_per_region": np.int64(centres), "num_regions": np.int64(num_regions),
+            "regions_per_row": np.int64(regions.shape[-1])}
+
+
+def _net(jacobian: bool, xn: Array, regions: Array, tables: NetTables):
+    (n, inputs), p, outputs = xn.shape, regions.shape[-1], tables.bias.shape[-1]
+    results = [jax.ShapeDtypeStruct((n, p, outputs), xn.dtype),
+               jax.ShapeDtypeStruct((n, p, outputs, inputs), xn.dtype)]
+    tables = NetTables(*(jnp.asarray(t, xn.dtype) for t in tables))
+    return _call("irbfn", jacobian, xn.dtype, results, xn, regions.astype(jnp.int32), *tables,
+                 **_net_attrs(tables, regions))
+
+
+@jax.custom_jvp
+def region_outputs(xn: Array, regions: Array, tables: NetTables) -> Array:
+    """Each neighbour region's head output at normalised inputs (bias included).
+
+    `irbfn.apply_sparse` is sum_p gamma[n, p] * region_outputs(...)[n, p], denormalised.
+
+    Args:
+      xn: `(n, D)` normalised inputs, float32 or float64.
+      regions: `(n, P)` int region indices (`irbfn.neighbour_regions`).
+      tables: `NetTables` (cast to xn's dtype).
+    Returns:
+      `(n, P, O)` in xn's dtype.
+    """
+    return _net(False, xn, regions, tables)
+
+
+@functools.partial(region_outputs.defjvp, symbolic_zeros=True)
+def _region_outputs_jvp(primals, tangents):
+    xn, regions, tables = primals
+    d_xn, _, d_tables = tangents
+    _require_zero_tangents(jax.tree.leaves(d_tables, is_leaf=lambda t: isinstance(t, SymbolicZero)),
+                           "inputs of the network")
+    out, jac = _net(True, xn, regions, tables)
+    if isinstance(d_xn, SymbolicZero):
+        return out, jnp.zeros_like(out)
+    return out, jnp.einsum("npod,nd->npo", jac, d_xn)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sampled states
+
+
+@functools.cache
+def _sampling_tables(num_samples: int) -> tuple[np.ndarray, ...]:
+    """float64 (heading at the gap nodes (4, G), node weights (G,), heading (4, S) and curvature
+    (4, S) bases at the samples, u at the samples (S,)) and the nodes per gap; from `spiral`."""
+    nodes, weights, per_gap = spiral.gap_nodes(num_samples)
+    u = np.linspace(0.0, 1.0, num_samples)
+    heading_nodes = spiral.HEADING_BASIS @ (nodes.ravel()[None, :] ** np.arange(5)[:, None])
+    heading_samples = spiral.HEADING_BASIS @ (u[None, :] ** np.arange(5)[:, None])
+    curvature_samples = spiral.CURVATURE_BASIS @ (u[None, :] ** np.arange(4)[:, None])
+    return heading_nodes, weights.ravel(), heading_samples, curvature_samples, u, per_gap
+
+
+def _trig_attrs(dtype: Any) -> dict[str, np.ndarray]:
+    half_pi, sin_series, cos_series = trig.reduction_constants(dtype)
+    return {"half_pi": np.asarray(half_pi, np.float64),
+            "sin_series": np.asarray(sin_series, np.float64),
+            "cos_series": np.asarray(cos_series, np.float64)}
+
+
+def _states(jacobian: bool, params: Array, num_samples: int):
+    lead, dtype = params.shape[:-1], params.dtype
+    *tables, per_gap = _sampling_tables(num_samples)
+    results = [jax.ShapeDtypeStruct((*lead, num_samples, 5), dtype),
+               jax.ShapeDtypeStruct((*lead, num_samples, 4, 5), dtype)]
+    return _call("spiral", jacobian, dtype, results, params,
+                 *(jnp.asarray(t, dtype) for t in tables),
+                 samples=np.int64(num_samples), per_gap=np.int64(per_gap), **_trig_attrs(dtype))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def sample_states(params: Array, num_samples: int) -> Array:
+    """`spiral.sample_states` for any leading shape: the same nodes, sums and sin/cos.
+
+    Args:
+      params: `(..., 5)` float32 or float64.
+      num_samples: static int >= 2.
+    Returns:
+      `(..., num_samples, 5)` rows (s, x, y, theta, kappa).
+    """
+    if num_samples < 2:
+        raise ValueError(f"num_samples must be at least 2, got {num_samples}")
+    return _states(False, params, num_samples)
+
+
+@sample_states.defjvp
+def _sample_states_jvp(num_samples: int, primals, tangents):
+    (params,), (d_params,) = primals, tangents
+    states, jac = _states(True, params, num_samples)  # jac (..., S, 4, 5): x, y, theta, kappa
+    u = jnp.asarray(np.linspace(0.0, 1.0, num_samples), params.dtype)
+    d_s = u * d_params[..., 4:5]  # s = sf * u
+    d_rest = jnp.einsum("...src,...c->...sr", jac, d_params)
+    return states, jnp.concatenate([d_s[..., None], d_rest], axis=-1)
+
+
+def sample_states_and_jacobian(params: Array, num_samples: int) -> tuple[Array, Array]:
+    """The states and d (x, y, theta, kappa) / d params from one kernel call.
+
+    Args:
+      params: `(..., 5)`; num_samples: static int >= 2.
+    Returns:
+      states `(..., S, 5)` and jacobian `(..., S, 4, 5)` (columns k0, k1, k2, k3, arc_length).
+    """
+    if num_samples < 2:
+        raise ValueError(f"num_samples must be at least 2, got {num_samples}")
+    return _states(True, params, num_samples)
+
+
+__all__ = ["NetTables", "available", "library_path", "net_tables", "region_outputs",
+           "sample_states", "sample_states_and_jacobian", "unavailable_reason"]

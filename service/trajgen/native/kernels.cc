@@ -1,0 +1,565 @@
+// trajgen's CPU kernels, as XLA FFI handlers (registered by trajgen/native/__init__.py).
+//
+// XLA:CPU lowers the two hot parts of the serving path poorly: the sparse IRBFN gathers every
+// neighbour region's tables into new arrays before it uses them, and the sampled states need a
+// cumulative sum, which becomes a reduce-window, over a short axis. Both are simple loops here.
+// The pure-JAX functions (trajgen.model.irbfn.apply_sparse, trajgen.core.spiral.sample_states)
+// stay the reference; tests/native compares the two, values and Jacobians.
+//
+// Every shape is checked by element count, so the leading unit axes that vmap's "expand_dims"
+// method adds to unbatched arguments are fine; a mismatch is an InvalidArgument error, and so is a
+// region index outside the table, never a read out of bounds.
+
+#include <atomic>
+#include <cmath>
+#include <cstddef>
+#include <cstdint>
+#include <limits>
+#include <memory>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+// One copy of each hot loop per instruction set, chosen when the library loads.
+#define TRAJGEN_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define TRAJGEN_CLONES
+#endif
+#define TRAJGEN_INLINE inline __attribute__((always_inline))
+
+namespace {
+
+ffi::Error SizeError(const char* what) {
+  return ffi::Error::InvalidArgument(std::string("trajgen kernel: ") + what);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Sparse IRBFN: per-region outputs for each (row, neighbour) pair
+//
+//   z_d   = (xn[n, d] - centres[r, d, k]) * inv_widths[r, d, k]
+//   phi_k = 1 / (1 + sum_d z_d^2)                       (inverse quadratic kernel)
+//   out[n, p, o] = bias[r, o] + sum_k weights[r, o, k] phi_k,   r = regions[n, p]
+//   jac[n, p, o, d] = sum_k weights[r, o, k] (-2 phi_k^2 z_d inv_widths[r, d, k])
+
+struct Net {
+  const void* xn;
+  const int32_t* regions;
+  const void* centres;
+  const void* inv_widths;
+  const void* weights;
+  const void* bias;
+  void* out;
+  void* jac;  // null: values only
+  int64_t rows, per_row, inputs, outputs, centres_per_region, num_regions;
+};
+
+// One pair, any sizes: phi and its gradient in scratch, then one dot per output (and input).
+template <typename T>
+TRAJGEN_INLINE void NetPairGeneric(const Net& s, int64_t pair, int64_t r, T* phi, T* grad) {
+  const int64_t K = s.centres_per_region, D = s.inputs, O = s.outputs;
+  const T* x = static_cast<const T*>(s.xn) + (pair / s.per_row) * D;
+  const T* c = static_cast<const T*>(s.centres) + r * D * K;
+  const T* iw = static_cast<const T*>(s.inv_widths) + r * D * K;
+  const T* w = static_cast<const T*>(s.weights) + r * O * K;
+  const T* b = static_cast<const T*>(s.bias) + r * O;
+  T* out = static_cast<T*>(s.out) + pair * O;
+  T* jac = s.jac != nullptr ? static_cast<T*>(s.jac) + pair * O * D : nullptr;
+  for (int64_t k = 0; k < K; ++k) phi[k] = T(0);
+  for (int64_t d = 0; d < D; ++d) {
+    for (int64_t k = 0; k < K; ++k) {
+      const T z = (x[d] - c[d * K + k]) * iw[d * K + k];
+      phi[k] += z * z;
+    }
+  }
+  for (int64_t k = 0; k < K; ++k) phi[k] = T(1) / (T(1) + phi[k]);
+  for (int64_t q = 0; q < O; ++q) {
+    T acc = b[q];
+    for (int64_t k = 0; k < K; ++k) acc += w[q * K + k] * phi[k];
+    out[q] = acc;
+  }
+  if (jac == nullptr) return;
+  for (int64_t d = 0; d < D; ++d) {
+    for (int64_t k = 0; k < K; ++k) {
+      const T z = (x[d] - c[d * K + k]) * iw[d * K + k];
+      grad[k] = T(-2) * phi[k] * phi[k] * z * iw[d * K + k];
+    }
+    for (int64_t q = 0; q < O; ++q) {
+      T acc = T(0);
+      for (int64_t k = 0; k < K; ++k) acc += w[q * K + k] * grad[k];
+      jac[q * D + d] = acc;
+    }
+  }
+}
+
+// One pair of the default architecture (4 inputs, 3 outputs): a single pass over the centres with
+// scalar accumulators, which the compiler vectorises as reductions.
+template <typename T>
+TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
+  const int64_t K = s.centres_per_region;
+  const T* x = static_cast<const T*>(s.xn) + (pair / s.per_row) * 4;
+  const T* c = static_cast<const T*>(s.centres) + r * 4 * K;
+  const T* iw = static_cast<const T*>(s.inv_widths) + r * 4 * K;
+  const T* w = static_cast<const T*>(s.weights) + r * 3 * K;
+  const T* b = static_cast<const T*>(s.bias) + r * 3;
+  const T x0 = x[0], x1 = x[1], x2 = x[2], x3 = x[3];
+  const T *c0 = c, *c1 = c + K, *c2 = c + 2 * K, *c3 = c + 3 * K;
+  const T *i0 = iw, *i1 = iw + K, *i2 = iw + 2 * K, *i3 = iw + 3 * K;
+  const T *w0 = w, *w1 = w + K, *w2 = w + 2 * K;
+  T* out = static_cast<T*>(s.out) + pair * 3;
+  if (s.jac == nullptr) {
+    T a0 = T(0), a1 = T(0), a2 = T(0);
+#pragma omp simd reduction(+ : a0, a1, a2)
+    for (int64_t k = 0; k < K; ++k) {
+      const T z0 = (x0 - c0[k]) * i0[k], z1 = (x1 - c1[k]) * i1[k];
+      const T z2 = (x2 - c2[k]) * i2[k], z3 = (x3 - c3[k]) * i3[k];
+      const T phi = T(1) / (T(1) + z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3);
+      a0 += phi * w0[k];
+      a1 += phi * w1[k];
+      a2 += phi * w2[k];
+    }
+    out[0] = b[0] + a0;
+    out[1] = b[1] + a1;
+    out[2] = b[2] + a2;
+    return;
+  }
+  // With the Jacobian: g_d = -2 phi^2 z_d iw_d, and jac[o, d] = sum_k w_o g_d.
+  T a0 = T(0), a1 = T(0), a2 = T(0);
+  T j00 = T(0), j01 = T(0), j02 = T(0), j03 = T(0);
+  T j10 = T(0), j11 = T(0), j12 = T(0), j13 = T(0);
+  T j20 = T(0), j21 = T(0), j22 = T(0), j23 = T(0);
+#pragma omp simd reduction(+ : a0, a1, a2, j00, j01, j02, j03, j10, j11, j12, j13, j20, j21, \
+                               j22, j23)
+  for (int64_t k = 0; k < K; ++k) {
+    const T z0 = (x0 - c0[k]) * i0[k], z1 = (x1 - c1[k]) * i1[k];
+    const T z2 = (x2 - c2[k]) * i2[k], z3 = (x3 - c3[k]) * i3[k];
+    const T phi = T(1) / (T(1) + z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3);
+    const T slope = T(-2) * phi * phi;
+    const T g0 = slope * z0 * i0[k], g1 = slope * z1 * i1[k];
+    const T g2 = slope * z2 * i2[k], g3 = slope * z3 * i3[k];
+    const T v0 = w0[k], v1 = w1[k], v2 = w2[k];
+    a0 += phi * v0;
+    a1 += phi * v1;
+    a2 += phi * v2;
+    j00 += v0 * g0; j01 += v0 * g1; j02 += v0 * g2; j03 += v0 * g3;
+    j10 += v1 * g0; j11 += v1 * g1; j12 += v1 * g2; j13 += v1 * g3;
+    j20 += v2 * g0; j21 += v2 * g1; j22 += v2 * g2; j23 += v2 * g3;
+  }
+  out[0] = b[0] + a0;
+  out[1] = b[1] + a1;
+  out[2] = b[2] + a2;
+  T* jac = static_cast<T*>(s.jac) + pair * 12;
+  const T values[12] = {j00, j01, j02, j03, j10, j11, j12, j13, j20, j21, j22, j23};
+  for (int i = 0; i < 12; ++i) jac[i] = values[i];
+}
+
+// Pairs order[begin:end), which the caller sorted by region so that consecutive pairs reuse one
+// region's tables from the L1 cache (the tables as a whole exceed L2).
+template <typename T>
+TRAJGEN_INLINE void NetRangeBody(const Net& s, const int64_t* order, int64_t begin, int64_t end) {
+  const bool fixed = s.inputs == 4 && s.outputs == 3;
+  std::vector<T> phi(fixed ? 0 : s.centres_per_region), grad(fixed ? 0 : s.centres_per_region);
+  for (int64_t at = begin; at < end; ++at) {
+    const int64_t pair = order[at];
+    const int64_t r = s.regions[pair];
+    if (fixed) {
+      NetPair43<T>(s, pair, r);
+    } else {
+      NetPairGeneric<T>(s, pair, r, phi.data(), grad.data());
+    }
+  }
+}
+
+TRAJGEN_CLONES void NetRangeF32(const Net& s, const int64_t* order, int64_t begin, int64_t end) {
+  NetRangeBody<float>(s, order, begin, end);
+}
+TRAJGEN_CLONES void NetRangeF64(const Net& s, const int64_t* order, int64_t begin, int64_t end) {
+  NetRangeBody<double>(s, order, begin, end);
+}
+
+// Runs fn(begin, end) over [0, total) in chunks, on the calling thread and, when the batch is
+// large enough to pay for it, on one task of XLA's intra-op thread pool. The task may start late
+// or never (a busy pool): chunks are claimed from a shared counter, the caller waits only for
+// chunks that were claimed, and a task that starts after the last chunk touches nothing but the
+// shared counters, which it co-owns.
+template <typename F>
+void Parallel(ffi::ThreadPool& pool, int64_t total, int64_t min_per_task, F fn) {
+  const int64_t threads = pool.num_threads();
+  if (threads < 1 || total < 2 * min_per_task) {
+    fn(0, total);
+    return;
+  }
+  struct Shared {
+    std::atomic<int64_t> next{0}, done{0};
+  };
+  const int64_t chunk = std::max<int64_t>(min_per_task / 4, 1);
+  const int64_t chunks = (total + chunk - 1) / chunk;
+  auto shared = std::make_shared<Shared>();
+  auto work = [shared, chunk, chunks, total, &fn] {
+    for (int64_t i; (i = shared->next.fetch_add(1)) < chunks;) {
+      fn(i * chunk, std::min(total, (i + 1) * chunk));
+      shared->done.fetch_add(1, std::memory_order_release);
+    }
+  };
+  // The pool task holds the counters, never fn's captures, past its last claimed chunk.
+  pool.Schedule([shared, chunk, chunks, total, fnp = &fn]() {
+    for (int64_t i; (i = shared->next.fetch_add(1)) < chunks;) {
+      (*fnp)(i * chunk, std::min(total, (i + 1) * chunk));
+      shared->done.fetch_add(1, std::memory_order_release);
+    }
+  });
+  work();
+  while (shared->done.load(std::memory_order_acquire) < chunks) std::this_thread::yield();
+}
+
+template <ffi::DataType DT>
+ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
+                   ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
+                   ffi::Buffer<DT> bias, int64_t inputs, int64_t outputs,
+                   int64_t centres_per_region, int64_t num_regions, int64_t per_row,
+                   ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT>* jac) {
+  if (inputs <= 0 || outputs <= 0 || centres_per_region <= 0 || num_regions <= 0 || per_row <= 0)
+    return SizeError("irbfn: every size attribute must be positive");
+  const auto table = static_cast<size_t>(num_regions * centres_per_region);
+  const size_t rows = xn.element_count() / static_cast<size_t>(inputs);
+  const size_t pairs = rows * static_cast<size_t>(per_row);
+  if (xn.element_count() != rows * inputs || regions.element_count() != pairs ||
+      centres.element_count() != table * inputs || inv_widths.element_count() != table * inputs ||
+      weights.element_count() != table * outputs ||
+      bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
+      out->element_count() != pairs * outputs ||
+      (jac != nullptr && (*jac)->element_count() != pairs * outputs * inputs))
+    return SizeError("irbfn: buffer sizes do not match the attributes");
+  Net s{xn.untyped_data(), regions.typed_data(), centres.untyped_data(),
+        inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
+        out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
+        static_cast<int64_t>(rows), per_row, inputs, outputs, centres_per_region, num_regions};
+  // Counting sort of the pairs by region.
+  std::vector<int64_t> start(num_regions + 1, 0);
+  for (size_t i = 0; i < pairs; ++i) {
+    const int64_t r = s.regions[i];
+    if (r < 0 || r >= num_regions)
+      return SizeError(("irbfn: region index " + std::to_string(r) + " outside [0, " +
+                        std::to_string(num_regions) + ")").c_str());
+    ++start[r + 1];
+  }
+  for (int64_t r = 0; r < num_regions; ++r) start[r + 1] += start[r];
+  std::vector<int64_t> order(pairs), next(start.begin(), start.end() - 1);
+  for (size_t i = 0; i < pairs; ++i) order[next[s.regions[i]]++] = static_cast<int64_t>(i);
+  Parallel(pool, static_cast<int64_t>(pairs), 1024, [&](int64_t begin, int64_t end) {
+    if constexpr (DT == ffi::F32) {
+      NetRangeF32(s, order.data(), begin, end);
+    } else {
+      NetRangeF64(s, order.data(), begin, end);
+    }
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error NetValue(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
+                    ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
+                    ffi::Buffer<DT> bias, int64_t inputs, int64_t outputs,
+                    int64_t centres_per_region, int64_t num_regions, int64_t per_row,
+                    ffi::ResultBuffer<DT> out) {
+  return NetImpl<DT>(pool, xn, regions, centres, inv_widths, weights, bias, inputs, outputs,
+                     centres_per_region, num_regions, per_row, out, nullptr);
+}
+
+template <ffi::DataType DT>
+ffi::Error NetJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
+                       ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths,
+                       ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
+                       int64_t outputs, int64_t centres_per_region, int64_t num_regions,
+                       int64_t per_row, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac) {
+  return NetImpl<DT>(pool, xn, regions, centres, inv_widths, weights, bias, inputs, outputs,
+                     centres_per_region, num_regions, per_row, out, &jac);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Sampled states of cubic spirals
+//
+// params (k0, k1, k2, k3, sf) per trajectory. At the G = (S - 1) * m quadrature nodes (m per gap
+// between consecutive samples), theta_j = sf * sum_i k_i heading_nodes[i, j]; the position
+// increments over gap g are sf * sum_{j in g} w_j (cos theta_j, sin theta_j), accumulated from
+// (0, 0). theta and kappa at the samples are the polynomials k . heading_samples * sf and
+// k . curvature_samples. jac[t, i, row, col]: rows (x, y, theta, kappa), columns (k0..k3, sf).
+// sin and cos use the same reduction and series as trajgen.core.trig (passed in as attributes).
+
+struct Trig {
+  double half_pi[3];
+  std::vector<double> sin_series, cos_series;  // of (sin r - r) / r^3 and (cos r - 1) / r^2 in r^2
+};
+
+// Series terms per format, as trajgen.core.trig._TERMS (the attributes must have these sizes): fixed
+// at compile time so that the loop over the nodes vectorises.
+template <typename T>
+struct SeriesTerms;
+template <>
+struct SeriesTerms<float> {
+  static constexpr int kSin = 4, kCos = 5;
+};
+template <>
+struct SeriesTerms<double> {
+  static constexpr int kSin = 7, kCos = 8;
+};
+
+// 1.5 * 2^(mantissa bits): (x + this) - this rounds |x| < 2^(mantissa bits - 1) to an integer.
+template <typename T>
+constexpr T kRound = T(1.5) * T(1LL << (std::numeric_limits<T>::digits - 1));
+
+template <int N, typename T>
+TRAJGEN_INLINE T Horner(T r2, const T* coeffs) {
+  T acc = coeffs[N - 1];
+  for (int i = N - 2; i >= 0; --i) acc = acc * r2 + coeffs[i];
+  return acc;
+}
+
+struct Spiral {
+  const void* params;
+  const void* heading_nodes;    // (4, G)
+  const void* node_weights;     // (G,)
+  const void* heading_samples;  // (4, S)
+  const void* curvature_samples;  // (4, S)
+  const void* u_samples;        // (S,)
+  void* states;                 // (n, S, 5)
+  void* jac;                    // (n, S, 4, 5) or null
+  int64_t trajectories, samples, per_gap;
+};
+
+// sin and cos by the reduction and series of trajgen.core.trig. The rounding adds and subtracts
+// 1.5 * 2^mantissa (ties to even, like jnp.round) and every branch is a select, so that loops
+// calling this vectorise (with -fno-trapping-math).
+template <typename T>
+struct SinCosConstants {
+  T p0, p1, p2;
+  T sin_c[SeriesTerms<T>::kSin], cos_c[SeriesTerms<T>::kCos];
+  explicit SinCosConstants(const Trig& trig)
+      : p0(T(trig.half_pi[0])), p1(T(trig.half_pi[1])), p2(T(trig.half_pi[2])) {
+    for (int i = 0; i < SeriesTerms<T>::kSin; ++i) sin_c[i] = T(trig.sin_series[i]);
+    for (int i = 0; i < SeriesTerms<T>::kCos; ++i) cos_c[i] = T(trig.cos_series[i]);
+  }
+};
+
+template <typename T>
+TRAJGEN_INLINE void SinCos(T th, const SinCosConstants<T>& k, T& sin_out, T& cos_out) {
+  const T two_over_pi = T(0.63661977236758134307553505349005744813783858296182579499);
+  const T limit = T(0.7853981633974483) + T(1e-3);
+  const T q = (th * two_over_pi + kRound<T>) - kRound<T>;
+  T r = ((th - q * k.p0) - q * k.p1) - q * k.p2;
+  r = r < -limit ? -limit : r;
+  r = r > limit ? limit : r;
+  const T r2 = r * r;
+  const T sr = r + r * r2 * Horner<SeriesTerms<T>::kSin>(r2, k.sin_c);
+  const T cr = T(1) + r2 * Horner<SeriesTerms<T>::kCos>(r2, k.cos_c);
+  T qc = q < T(-1073741824.0) ? T(-1073741824.0) : q;  // keeps the cast defined
+  qc = qc > T(1073741824.0) ? T(1073741824.0) : qc;
+  const int32_t quadrant = static_cast<int32_t>(qc) & 3;
+  const T sv = (quadrant & 1) ? cr : sr, cv = (quadrant & 1) ? sr : cr;
+  sin_out = (quadrant & 2) ? -sv : sv;
+  cos_out = ((quadrant + 1) & 2) ? -cv : cv;
+}
+
+// Trajectories are computed kLanes at a time, one per SIMD lane: every step of the quadrature and
+// of the running sums is then the same vector operation across the lanes.
+constexpr int kLanes = 8;
+
+template <typename T, bool kJac>
+TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, int64_t t0,
+                                int lanes) {
+  constexpr int L = kLanes;
+  const int64_t S = s.samples, m = s.per_gap, G = (S - 1) * m;
+  const T* hn = static_cast<const T*>(s.heading_nodes);
+  const T* wn = static_cast<const T*>(s.node_weights);
+  const T* hs = static_cast<const T*>(s.heading_samples);
+  const T* cs = static_cast<const T*>(s.curvature_samples);
+  const T* us = static_cast<const T*>(s.u_samples);
+  const T* params = static_cast<const T*>(s.params);
+  T k0[L], k1[L], k2[L], k3[L], sf[L];
+  for (int l = 0; l < L; ++l) {  // unused lanes repeat the last trajectory (never written)
+    const T* p = params + (t0 + (l < lanes ? l : lanes - 1)) * 5;
+    k0[l] = p[0]; k1[l] = p[1]; k2[l] = p[2]; k3[l] = p[3]; sf[l] = p[4];
+  }
+  T x[L] = {}, y[L] = {};
+  // For the Jacobian: d x / d k_c = -sf^2 sum w H_c sin, d y / d k_c = sf^2 sum w H_c cos,
+  // d x / d sf = sum w (cos - theta sin), d y / d sf = sum w (sin + theta cos).
+  T xs0[L] = {}, xs1[L] = {}, xs2[L] = {}, xs3[L] = {}, yc0[L] = {}, yc1[L] = {}, yc2[L] = {},
+    yc3[L] = {}, xsf[L] = {}, ysf[L] = {};
+  for (int64_t i = 0; i < S; ++i) {
+    for (int64_t j = (i - 1) * m; i > 0 && j < i * m; ++j) {
+      const T w = wn[j], h0 = hn[j], h1 = hn[G + j], h2 = hn[2 * G + j], h3 = hn[3 * G + j];
+#pragma omp simd
+      for (int l = 0; l < L; ++l) {
+        const T th = sf[l] * (k0[l] * h0 + k1[l] * h1 + k2[l] * h2 + k3[l] * h3);
+        T sn, cn;
+        SinCos<T>(th, kc, sn, cn);
+        const T ws = w * sn, wc = w * cn;
+        x[l] += sf[l] * wc;
+        y[l] += sf[l] * ws;
+        if constexpr (kJac) {
+          xs0[l] += h0 * ws; xs1[l] += h1 * ws; xs2[l] += h2 * ws; xs3[l] += h3 * ws;
+          yc0[l] += h0 * wc; yc1[l] += h1 * wc; yc2[l] += h2 * wc; yc3[l] += h3 * wc;
+          xsf[l] += wc - th * ws;
+          ysf[l] += ws + th * wc;
+        }
+      }
+    }
+    const T a0 = hs[i], a1 = hs[S + i], a2 = hs[2 * S + i], a3 = hs[3 * S + i];
+    const T b0 = cs[i], b1 = cs[S + i], b2 = cs[2 * S + i], b3 = cs[3 * S + i];
+    for (int l = 0; l < lanes; ++l) {
+      const T h = k0[l] * a0 + k1[l] * a1 + k2[l] * a2 + k3[l] * a3;
+      T* row = static_cast<T*>(s.states) + ((t0 + l) * S + i) * 5;
+      row[0] = sf[l] * us[i];
+      row[1] = x[l];
+      row[2] = y[l];
+      row[3] = sf[l] * h;
+      row[4] = k0[l] * b0 + k1[l] * b1 + k2[l] * b2 + k3[l] * b3;
+      if constexpr (kJac) {
+        const T sf2 = sf[l] * sf[l];
+        T* jr = static_cast<T*>(s.jac) + ((t0 + l) * S + i) * 20;
+        jr[0] = -sf2 * xs0[l]; jr[1] = -sf2 * xs1[l]; jr[2] = -sf2 * xs2[l];
+        jr[3] = -sf2 * xs3[l]; jr[4] = xsf[l];
+        jr[5] = sf2 * yc0[l]; jr[6] = sf2 * yc1[l]; jr[7] = sf2 * yc2[l];
+        jr[8] = sf2 * yc3[l]; jr[9] = ysf[l];
+        jr[10] = sf[l] * a0; jr[11] = sf[l] * a1; jr[12] = sf[l] * a2; jr[13] = sf[l] * a3;
+        jr[14] = h;
+        jr[15] = b0; jr[16] = b1; jr[17] = b2; jr[18] = b3; jr[19] = T(0);
+      }
+    }
+  }
+}
+
+template <typename T>
+TRAJGEN_INLINE void SpiralRangeBody(const Spiral& s, const Trig& trig, int64_t begin, int64_t end) {
+  const SinCosConstants<T> kc(trig);
+  for (int64_t t0 = begin; t0 < end; t0 += kLanes) {
+    const int lanes = static_cast<int>(std::min<int64_t>(kLanes, end - t0));
+    if (s.jac != nullptr) {
+      SpiralBlock<T, true>(s, kc, t0, lanes);
+    } else {
+      SpiralBlock<T, false>(s, kc, t0, lanes);
+    }
+  }
+}
+
+TRAJGEN_CLONES void SpiralRangeF32(const Spiral& s, const Trig& trig, int64_t b, int64_t e) {
+  SpiralRangeBody<float>(s, trig, b, e);
+}
+TRAJGEN_CLONES void SpiralRangeF64(const Spiral& s, const Trig& trig, int64_t b, int64_t e) {
+  SpiralRangeBody<double>(s, trig, b, e);
+}
+
+template <ffi::DataType DT>
+ffi::Error SpiralImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<DT> heading_nodes,
+                      ffi::Buffer<DT> node_weights, ffi::Buffer<DT> heading_samples,
+                      ffi::Buffer<DT> curvature_samples, ffi::Buffer<DT> u_samples,
+                      int64_t samples, int64_t per_gap, ffi::Span<const double> half_pi,
+                      ffi::Span<const double> sin_series, ffi::Span<const double> cos_series,
+                      ffi::ResultBuffer<DT> states, ffi::ResultBuffer<DT>* jac) {
+  if (samples < 2 || per_gap < 1) return SizeError("spiral: samples >= 2 and per_gap >= 1");
+  using T = ffi::NativeType<DT>;
+  if (half_pi.size() != 3 || sin_series.size() != SeriesTerms<T>::kSin ||
+      cos_series.size() != SeriesTerms<T>::kCos)
+    return SizeError("spiral: trig constants: 3 parts of pi/2 and trajgen.core.trig's series");
+  const size_t n = params.element_count() / 5, S = static_cast<size_t>(samples);
+  const size_t G = (S - 1) * static_cast<size_t>(per_gap);
+  if (params.element_count() != n * 5 || heading_nodes.element_count() != 4 * G ||
+      node_weights.element_count() != G || heading_samples.element_count() != 4 * S ||
+      curvature_samples.element_count() != 4 * S || u_samples.element_count() != S ||
+      states->element_count() != n * S * 5 ||
+      (jac != nullptr && (*jac)->element_count() != n * S * 20))
+    return SizeError("spiral: buffer sizes do not match the attributes");
+  Trig trig{{half_pi[0], half_pi[1], half_pi[2]},
+            std::vector<double>(sin_series.begin(), sin_series.end()),
+            std::vector<double>(cos_series.begin(), cos_series.end())};
+  Spiral s{params.untyped_data(), heading_nodes.untyped_data(), node_weights.untyped_data(),
+           heading_samples.untyped_data(), curvature_samples.untyped_data(),
+           u_samples.untyped_data(), states->untyped_data(),
+           jac != nullptr ? (*jac)->untyped_data() : nullptr, static_cast<int64_t>(n),
+           samples, per_gap};
+  Parallel(pool, static_cast<int64_t>(n), 8 * kLanes, [&](int64_t begin, int64_t end) {
+    if constexpr (DT == ffi::F32) {
+      SpiralRangeF32(s, trig, begin, end);
+    } else {
+      SpiralRangeF64(s, trig, begin, end);
+    }
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error SpiralValue(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<DT> hn,
+                       ffi::Buffer<DT> wn, ffi::Buffer<DT> hs, ffi::Buffer<DT> cs,
+                       ffi::Buffer<DT> us, int64_t samples, int64_t per_gap,
+                       ffi::Span<const double> half_pi, ffi::Span<const double> sin_series,
+                       ffi::Span<const double> cos_series, ffi::ResultBuffer<DT> states) {
+  return SpiralImpl<DT>(pool, params, hn, wn, hs, cs, us, samples, per_gap, half_pi, sin_series,
+                        cos_series, states, nullptr);
+}
+
+template <ffi::DataType DT>
+ffi::Error SpiralJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<DT> hn,
+                          ffi::Buffer<DT> wn, ffi::Buffer<DT> hs, ffi::Buffer<DT> cs,
+                          ffi::Buffer<DT> us, int64_t samples, int64_t per_gap,
+                          ffi::Span<const double> half_pi, ffi::Span<const double> sin_series,
+                          ffi::Span<const double> cos_series, ffi::ResultBuffer<DT> states,
+                          ffi::ResultBuffer<DT> jac) {
+  return SpiralImpl<DT>(pool, params, hn, wn, hs, cs, us, samples, per_gap, half_pi, sin_series,
+                        cos_series, states, &jac);
+}
+
+}  // namespace
+
+#define TRAJGEN_NET_BINDING(DT)                       \
+  ffi::Ffi::Bind()                                    \
+      .Ctx<ffi::ThreadPool>()                         \
+      .Arg<ffi::Buffer<DT>>()       /* xn (n, D) */   \
+      .Arg<ffi::Buffer<ffi::S32>>() /* regions (n, P) */ \
+      .Arg<ffi::Buffer<DT>>()       /* centres (R, D, K) */ \
+      .Arg<ffi::Buffer<DT>>()       /* inv_widths (R, D, K) */ \
+      .Arg<ffi::Buffer<DT>>()       /* weights (R, O, K) */ \
+      .Arg<ffi::Buffer<DT>>()       /* bias (R, O) */ \
+      .Attr<int64_t>("inputs")                        \
+      .Attr<int64_t>("outputs")                       \
+      .Attr<int64_t>("centres_per_region")            \
+      .Attr<int64_t>("num_regions")                   \
+      .Attr<int64_t>("regions_per_row")               \
+      .Ret<ffi::Buffer<DT>>() /* out (n, P, O) */
+
+#define TRAJGEN_SPIRAL_BINDING(DT)                    \
+  ffi::Ffi::Bind()                                    \
+      .Ctx<ffi::ThreadPool>()                         \
+      .Arg<ffi::Buffer<DT>>() /* params (n, 5) */     \
+      .Arg<ffi::Buffer<DT>>() /* heading_nodes (4, G) */ \
+      .Arg<ffi::Buffer<DT>>() /* node_weights (G,) */ \
+      .Arg<ffi::Buffer<DT>>() /* heading_samples (4, S) */ \
+      .Arg<ffi::Buffer<DT>>() /* curvature_samples (4, S) */ \
+      .Arg<ffi::Buffer<DT>>() /* u_samples (S,) */    \
+      .Attr<int64_t>("samples")                       \
+      .Attr<int64_t>("per_gap")                       \
+      .Attr<ffi::Span<const double>>("half_pi")       \
+      .Attr<ffi::Span<const double>>("sin_series")    \
+      .Attr<ffi::Span<const double>>("cos_series")    \
+      .Ret<ffi::Buffer<DT>>() /* states (n, S, 5) */
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenIrbfnF32, NetValue<ffi::F32>, TRAJGEN_NET_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenIrbfnF64, NetValue<ffi::F64>, TRAJGEN_NET_BINDING(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenIrbfnJacF32, NetJacobian<ffi::F32>,
+                              TRAJGEN_NET_BINDING(ffi::F32).Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenIrbfnJacF64, NetJacobian<ffi::F64>,
+                              TRAJGEN_NET_BINDING(ffi::F64).Ret<ffi::Buffer<ffi::F64>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralF32, SpiralValue<ffi::F32>,
+                              TRAJGEN_SPIRAL_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralF64, SpiralValue<ffi::F64>,
+                              TRAJGEN_SPIRAL_BINDING(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralJacF32, SpiralJacobian<ffi::F32>,
+                              TRAJGEN_SPIRAL_BINDING(ffi::F32).Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralJacF64, SpiralJacobian<ffi::F64>,
+                              TRAJGEN_SPIRAL_BINDING(ffi::F64).Ret<ffi::Buffer<ffi::F64>>());
+
+// A C symbol that the Python side reads to check it loaded this file's library.
+extern "C" int trajgen_native_abi() { return 1; }

@@ -1,0 +1,187 @@
+"""The native CPU kernels against the pure-JAX functions they replace: values, Jacobians, errors."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from trajgen import native
+from trajgen.core import spiral
+from trajgen.engine.planner import Planner, Variant
+from trajgen.model import irbfn
+from trajgen.model.artifact import bundled_model_dir, load_model
+
+
+def test_the_kernels_are_built_and_load():
+    # make install compiles them (setup.py); a machine with a C++ compiler must have them, or the
+    # service silently runs the slower pure-JAX path.
+    assert native.available(), native.unavailable_reason()
+    assert native.library_path() is not None
+
+
+def _spiral_params(count: int, seed: int = 0) -> np.ndarray:
+    """`(count, 5)`: curvatures in [-1, 1], arc lengths 0.5..20 m (turning up to ~20 rad)."""
+    rng = np.random.default_rng(seed)
+    knots = rng.uniform(-1.0, 1.0, (count, 4))
+    return np.concatenate([knots, rng.uniform(0.5, 20.0, (count, 1))], axis=1)
+
+
+def _reference_states(params: jax.Array, num_samples: int) -> jax.Array:
+    return jax.vmap(lambda p: spiral.sample_states(p, num_samples))(params)
+
+
+@pytest.mark.parametrize("num_samples", [2, 3, 17, 100])
+def test_states_equal_sample_states(num_samples):
+    with jax.enable_x64(True):
+        params = jnp.asarray(_spiral_params(64))
+        np.testing.assert_allclose(native.sample_states(params, num_samples),
+                                   _reference_states(params, num_samples), rtol=0, atol=1e-11)
+    params32 = jnp.asarray(_spiral_params(64), jnp.float32)
+    np.testing.assert_allclose(native.sample_states(params32, num_samples),
+                               _reference_states(params32, num_samples), rtol=0, atol=1e-4)
+
+
+def test_states_keep_any_leading_shape_and_vmap():
+    params = jnp.asarray(_spiral_params(12).reshape(3, 4, 5), jnp.float32)
+    batched = native.sample_states(params, 9)
+    assert batched.shape == (3, 4, 9, 5) and batched.dtype == jnp.float32
+    mapped = jax.vmap(jax.vmap(lambda p: native.sample_states(p, 9)))(params)
+    np.testing.assert_array_equal(batched, mapped)
+    np.testing.assert_array_equal(jax.jit(native.sample_states, static_argnums=1)(params, 9),
+                                  batched)
+
+
+def test_state_jacobians_equal_forward_mode_through_sample_states():
+    with jax.enable_x64(True):
+        params = jnp.asarray(_spiral_params(32, seed=1))
+        want = jax.vmap(jax.jacfwd(lambda p: spiral.sample_states(p, 40)))(params)  # (n, S, 5, 5)
+        got = jax.vmap(jax.jacfwd(lambda p: native.sample_states(p, 40)))(params)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+        states, jac = native.sample_states_and_jacobian(params, 40)
+        np.testing.assert_allclose(states, _reference_states(params, 40), atol=1e-11)
+        np.testing.assert_allclose(jac, want[:, :, 1:], rtol=1e-10, atol=1e-10)
+        # reverse mode goes through the same custom_jvp (transposed)
+        loss = lambda f: lambda p: jnp.sum(jnp.sin(f(p)[..., 1:4]))  # noqa: E731
+        np.testing.assert_allclose(jax.grad(loss(lambda p: native.sample_states(p, 40)))(params),
+                                   jax.grad(loss(lambda p: _reference_states(p, 40)))(params),
+                                   rtol=1e-10, atol=1e-10)
+
+
+def test_states_reject_bad_sample_counts():
+    with pytest.raises(ValueError, match="num_samples"):
+        native.sample_states(jnp.ones((2, 5)), 1)
+
+
+@pytest.fixture(scope="module")
+def model():
+    config, params, _ = load_model(bundled_model_dir())
+    return config, params
+
+
+def _goal_inputs(config: irbfn.IRBFNConfig, count: int, seed: int = 2) -> np.ndarray:
+    """`(count, D)` inputs over the whole trained domain and a little beyond its edges."""
+    rng = np.random.default_rng(seed)
+    low, high = np.array(config.domain_low), np.array(config.domain_high)
+    span = high - low
+    return rng.uniform(low - 0.05 * span, high + 0.05 * span, (count, len(low)))
+
+
+def _native_network(config: irbfn.IRBFNConfig, tables: native.NetTables):
+    return lambda x: irbfn.apply_sparse_with(
+        config, x, lambda xn, regions: native.region_outputs(xn, regions, tables))
+
+
+def test_network_equals_apply_sparse_in_float64(model):
+    config, params = model
+    with jax.enable_x64(True):
+        weights = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
+        x = jnp.asarray(_goal_inputs(config, 400))
+        net = _native_network(config, native.net_tables(weights))
+        np.testing.assert_allclose(net(x), irbfn.apply_sparse(weights, config, x),
+                                   rtol=1e-10, atol=1e-9)
+        want = jax.vmap(jax.jacfwd(lambda q: irbfn.apply_sparse(weights, config, q)))(x)
+        got = jax.vmap(jax.jacfwd(net))(x)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-8)
+
+
+def test_network_in_float32_rounds_no_worse_than_the_jax_form(model):
+    # The bundled model's heads have large weights (docs/accuracy.md), so float32 rounds its
+    # outputs by up to ~1e-2; the kernel's sums must round no worse than XLA's.
+    config, params = model
+    x = _goal_inputs(config, 2000, seed=3)
+    with jax.enable_x64(True):
+        weights64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
+        exact = np.asarray(irbfn.apply_sparse(weights64, config, jnp.asarray(x)))
+    weights32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
+    x32 = jnp.asarray(x, jnp.float32)
+    jax_error = np.abs(np.asarray(irbfn.apply_sparse(weights32, config, x32)) - exact)
+    native_error = np.abs(np.asarray(
+        _native_network(config, native.net_tables(weights32))(x32)) - exact)
+    assert native_error.max() <= 2 * jax_error.max()
+    assert np.median(native_error) <= 2 * np.median(jax_error)
+
+
+def test_network_errors_are_reported_not_read_out_of_bounds(model):
+    config, params = model
+    tables = native.net_tables(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params))
+    xn = jnp.zeros((3, config.num_inputs), jnp.float32)
+    regions = jnp.array([[0] * 8, [5] * 8, [config.num_regions] * 8], jnp.int32)
+    with pytest.raises(Exception, match="region index 1100 outside"):
+        jax.block_until_ready(native.region_outputs(xn, regions, tables))
+    short = tables._replace(bias=tables.bias[:-1])
+    with pytest.raises(Exception, match="buffer sizes do not match"):
+        jax.block_until_ready(native.region_outputs(xn, regions[:2], short))
+
+
+def test_network_refuses_derivatives_with_respect_to_its_weights(model):
+    config, params = model
+    tables = native.net_tables(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params))
+    xn = jnp.zeros((2, config.num_inputs), jnp.float32)
+    regions = jnp.zeros((2, 8), jnp.int32)
+    with pytest.raises(NotImplementedError, match="inputs of the network"):
+        jax.grad(lambda b: native.region_outputs(xn, regions, tables._replace(bias=b)).sum())(
+            tables.bias)
+
+
+GOALS = np.array([
+    [5.0, 1.0, 0.2, 0.0, 0.0],
+    [3.0, -2.0, -0.5, 0.3, 0.0],
+    [8.5, 4.0, 0.9, -0.6, 0.0],
+    [2.0, 0.3, 0.0, 0.0, 0.0],
+    [5.0, 1.0, 0.2, 0.0, 0.4],  # kappa_f != 0
+    [30.0, 5.0, 0.3, 0.0, 0.0],  # far outside the domain
+])
+
+
+@pytest.fixture(scope="module")
+def planners():
+    return {kernels: Planner.load(buckets=(8,), kernels=kernels) for kernels in ("jax", "native")}
+
+
+def test_planner_picks_the_kernels(planners):
+    assert planners["native"].native and not planners["jax"].native
+    assert Planner.load(buckets=(8,)).native  # "auto" on a CPU with the kernels built
+    with pytest.raises(ValueError, match="kernels must be one of"):
+        Planner.load(buckets=(8,), kernels="fast")
+
+
+@pytest.mark.parametrize("variant", [Variant(num_samples=30), Variant(num_samples=0),
+                                     Variant(num_samples=30, refine_steps=3),
+                                     Variant(num_samples=30, jacobians=True, refine_steps=1)])
+def test_planner_outputs_agree_between_the_kernels(planners, variant):
+    rows = GOALS.astype(np.float32)
+    jax_out, _ = planners["jax"].run_bucket(rows, variant)
+    native_out, _ = planners["native"].run_bucket(rows, variant)
+    assert jax_out.keys() == native_out.keys()
+    for key in ("in_domain", "feasible"):
+        np.testing.assert_array_equal(native_out[key], jax_out[key], err_msg=key)
+    # float32 rounding of the network (docs/accuracy.md) is the only difference; refinement
+    # removes it from the params.
+    atol = 2e-4 if variant.refine_steps >= 3 else 2e-2
+    for key, value in jax_out.items():
+        if value.dtype.kind == "f" and value.size:
+            scale = max(1.0, float(np.abs(value).max()))
+            np.testing.assert_allclose(native_out[key], value, rtol=0, atol=atol * scale,
+                                       err_msg=key)

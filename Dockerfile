@@ -18,13 +18,18 @@ ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1
 
+# g++ builds the native CPU kernels (setup.py, trajgen/native/kernels.cc); only this stage has it.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends g++=4:12.2.0-3 \
+ && rm -rf /var/lib/apt/lists/*
+
 RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 
 WORKDIR /src
 # Only what the wheel is built from (.dockerignore allows no more): the package, with the bundled
 # model as package data (service/trajgen/models/default), and its metadata.
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY service/ ./service/
 
 # One resolve for the package and, when asked for, the CUDA build of jax within the project's
@@ -35,6 +40,7 @@ RUN if [ -n "${JAX_EXTRA}" ]; then \
         pip install --no-cache-dir .; \
     fi \
  && python -c "import importlib.resources as r; m = r.files('trajgen') / 'models' / 'default'; assert (m / 'model.json').is_file() and (m / 'weights.safetensors').is_file(), m" \
+ && python -c "import trajgen.native as n; assert n.available(), n.unavailable_reason()" \
  && trajgen --version
 
 # ---- runtime: the venv only, as a non-root user ------------------------------------------------

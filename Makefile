@@ -14,7 +14,7 @@ STAMP  := $(VENV)/.installed
 SYSTEM_PACKAGES := chromium cmake g++ libgrpc++-dev libprotobuf-dev protobuf-compiler \
                    protobuf-compiler-grpc
 
-$(STAMP): pyproject.toml clients/python/pyproject.toml
+$(STAMP): pyproject.toml setup.py service/trajgen/native/kernels.cc clients/python/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'

@@ -76,6 +76,9 @@ ENGINE_TIMEOUT_S = 30.0  # generous: the comparison is throughput, not admission
 ENGINE_MAX_DELAY_S = 0.001
 ENGINE_MAX_BATCH_ROWS = 512
 
+KERNELS_NATIVE = ("the native CPU kernels (`trajgen.native`: the sparse network and the sampled "
+                  "states as XLA custom calls)")
+
 # Targets from the issue, and the paper's figure.
 TARGET_HZ = 1000.0
 PAPER_HZ = 230.0  # 500 trajectories per call on an RTX 2070 Super
@@ -122,7 +125,8 @@ def dense_predict_params(config, weights, goals):
 
 
 def build_network_plan_fn(config, predict_fn, num_samples: int):
-    """jit of `(weights, goals (n, 5)) -> (params (n, 5), states (n, S, 5) or None)`."""
+    """jit of `(weights, goals (n, 5)) -> (params (n, 5), states (n, S, 5) or None)`, pure JAX
+    (`spiral.sample_states`), whichever network `predict_fn` is."""
     import jax
 
     from trajgen.core import spiral
@@ -136,13 +140,15 @@ def build_network_plan_fn(config, predict_fn, num_samples: int):
     return jax.jit(plan)
 
 
-def build_states_fn(num_samples: int):
-    """jit of `params (n, 5) -> states (n, S, 5)`: the sampling alone."""
+def build_states_fn(serving_weights, num_samples: int):
+    """jit of `params (n, 5) -> states (n, S, 5)`: the sampling alone, as the planner does it
+    with these serving weights (the native kernel beside native weights)."""
     import jax
 
-    from trajgen.core import spiral
+    from trajgen.engine.planner import _states_fn
 
-    return jax.jit(jax.vmap(lambda p: spiral.sample_states(p, num_samples)))
+    sample = _states_fn(serving_weights)
+    return jax.jit(lambda params: sample(params, num_samples))
 
 
 def blocking(fn, *args):
@@ -235,18 +241,23 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
     import jax.numpy as jnp
 
     import trajgen
-    from trajgen.engine.planner import Variant
+    from trajgen.engine.planner import Planner, Variant
     from trajgen.model.predict import predict_params
 
     r = check_accuracy(planner, pool, reps)
     k = r["refine_timed_k"]
     weights, config = planner.weights, planner.config
+    serving = planner.serving_weights  # what the planner's compiled functions take
+    # The same planner with the pure-JAX functions: the implementation the kernels replace.
+    reference = Planner(config, planner.weights, planner.metadata, buckets=planner.buckets,
+                        kernels="jax")
     plain = Variant(num_samples=NUM_SAMPLES)
     r["bucket"] = planner.run_bucket(pool[0], plain)[1]
+    r["kernels"] = "native" if planner.native else "jax"
     r["n"] = pool[0].shape[0]
     params0 = jnp.asarray(planner.run_bucket(pool[0], Variant(num_samples=0))[0]["params"])
     net_fn = build_network_plan_fn(config, predict_params, 0)
-    states_fn = build_states_fn(NUM_SAMPLES)
+    states_fn = build_states_fn(serving, NUM_SAMPLES)
     sparse_fn = build_network_plan_fn(config, predict_params, NUM_SAMPLES)
     dense_fn = build_network_plan_fn(config, dense_predict_params, NUM_SAMPLES)
     dense_net_fn = build_network_plan_fn(config, dense_predict_params, 0)
@@ -258,7 +269,8 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
         "run_bucket": (lambda g: planner.run_bucket(g, plain), 1),
         "generate": (lambda g: planner.generate(g, num_samples=NUM_SAMPLES), 1),
         "params_only": (lambda g: planner.run_bucket(g, Variant(num_samples=0)), 1),
-        "network_only": (lambda g: blocking(net_fn, weights, jnp.asarray(g)), 1),
+        "jax_run_bucket": (lambda g: reference.run_bucket(g, plain), 1),
+        "network_only": (lambda g: blocking(net_fn, serving, jnp.asarray(g)), 1),
         "states_only": (lambda g: blocking(states_fn, params0), 1),
         "refined": (lambda g: planner.run_bucket(g, Variant(num_samples=0, refine_steps=k)), 1),
         "refined_states": (lambda g: planner.run_bucket(g, Variant(NUM_SAMPLES, refine_steps=k)),
@@ -266,6 +278,8 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
         "sparse_plan": (lambda g: blocking(sparse_fn, weights, jnp.asarray(g)), 1),
         "jacobians": (lambda g: planner.run_bucket(g, Variant(NUM_SAMPLES, jacobians=True)),
                       every(reps["jac"])),
+        "jax_jacobians": (lambda g: reference.run_bucket(g, Variant(NUM_SAMPLES, jacobians=True)),
+                          every(reps["jac"])),
         "solve": (lambda g: trajgen.solve(g.astype(np.float64)), every(reps["solve"])),
         "dense_plan": (lambda g: blocking(dense_fn, weights, jnp.asarray(g)), every(reps["dense"])),
         "dense_network": (lambda g: blocking(dense_net_fn, weights, jnp.asarray(g)),
@@ -404,10 +418,13 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
          f"(median difference) {ms(r['generate']['median_s'] - r['run_bucket']['median_s'])}",
          "", ""),
         ("   params only (num_samples=0), `run_bucket`", timing_cell(r["params_only"]), "", ""),
-        ("   network alone (`predict_params`, jitted here)", timing_cell(r["network_only"]),
-         "", ""),
-        (f"   {NUM_SAMPLES}-state sampling alone (jitted here)", timing_cell(r["states_only"]),
-         "", ""),
+        (f"   network alone (`predict_params` on the planner's {r['kernels']} weights, jitted "
+         "here)", timing_cell(r["network_only"]), "", ""),
+        (f"   {NUM_SAMPLES}-state sampling alone (the planner's {r['kernels']} sampler, jitted "
+         "here)", timing_cell(r["states_only"]), "", ""),
+        ("   the same call with kernels=\"jax\" (the pure-JAX functions)",
+         timing_cell(r["jax_run_bucket"]) + f"; the {r['kernels']} call is "
+         f"{r['jax_run_bucket']['median_s'] / r['run_bucket']['median_s']:.1f}x faster", "", ""),
         ("   vs the paper (230 Hz, RTX 2070 Super)",
          f"{r['run_bucket']['hz'] / PAPER_HZ:.2f}x the paper's rate", "", ""),
         (f"2. dense network (all regions) + {NUM_SAMPLES} states, jitted here",
@@ -432,6 +449,8 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
          f"mean {r['raw_error_mean']:.1e}, max {r['raw_error_max']:.1e}",
          f">= {TARGET_RAW_VS_SOLVE:.0f}x",
          verdict(r["solve"]["median_s"] / r["params_only"]["median_s"] >= TARGET_RAW_VS_SOLVE)),
+        ("   network alone vs solve",
+         f"{r['solve']['median_s'] / r['network_only']['median_s']:.1f}x", "", ""),
         (f"   raw network + {NUM_SAMPLES} states vs solve (params only)",
          f"{r['solve']['median_s'] / r['run_bucket']['median_s']:.1f}x", "", ""),
         (f"   network + refine_steps={r['refine_timed_k']} (params only)"
@@ -447,6 +466,7 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
         (f"   network + refinement + {NUM_SAMPLES} states", timing_cell(r["refined_states"]),
          "", ""),
         (f"4. jacobians=True, {NUM_SAMPLES} states", timing_cell(r["jacobians"]), "", ""),
+        ("   jacobians=True with kernels=\"jax\"", timing_cell(r["jax_jacobians"]), "", ""),
         ("   cost relative to the plain call",
          f"{r['jacobians']['median_s'] / r['run_bucket']['median_s']:.2f}x",
          f"<= {TARGET_JACOBIAN_COST:.0f}x",
@@ -574,6 +594,9 @@ docstring gives the method).
   noisy copy (the solver, the Jacobians and the dense form in every few rounds), so all of them
   see the same load. Figures are the median call ("Hz" = calls per second = 1 / median; each
   call plans all 500 goals); the best call is in brackets. Ratios use medians.
+- Kernels: the planner runs {KERNELS_NATIVE if planner.native else "the pure-JAX functions"};
+  `kernels="jax"` rows run the same planner on the pure-JAX functions (`irbfn.apply_sparse`,
+  `spiral.sample_states`), interleaved with the rest.
 - Dense vs sparse: both the same composition jitted in the benchmark (network -> params ->
   {NUM_SAMPLES} states); dense evaluates all {planner.config.num_regions} regions for every input,
   sparse the {planner.config.num_neighbours} nearest.

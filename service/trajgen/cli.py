@@ -8,7 +8,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from trajgen.errors import InvalidRequest, TrajgenError
-from trajgen.limits import DEFAULT_NUM_SAMPLES, SOLVER_MAX_ITERATIONS, SOLVER_TOLERANCE
+from trajgen.limits import (
+    DEFAULT_NUM_SAMPLES,
+    KERNEL_CHOICES,
+    SOLVER_MAX_ITERATIONS,
+    SOLVER_TOLERANCE,
+)
 
 # Exit statuses: 0 success, 1 a failure while running, 2 bad input or usage (argparse uses 2 too).
 EXIT_OK = 0
@@ -144,7 +149,7 @@ def _serve_overrides(args: argparse.Namespace) -> dict:
     """Settings from the flags that were given (the rest come from TRAJGEN_* or defaults)."""
     out: dict = {}
     for flag, key in (("host", "host"), ("model", "model"), ("drain_grace_s", "drain_grace_s"),
-                      ("compile_cache_dir", "compile_cache_dir")):
+                      ("compile_cache_dir", "compile_cache_dir"), ("kernels", "kernels")):
         if getattr(args, flag) is not None:
             out[key] = getattr(args, flag)
     groups = {"http": {"port": args.http_port, "cors_origins": args.cors_origin},
@@ -173,7 +178,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         settings = Settings(**_serve_overrides(args))
     except ValidationError as exc:
         raise InvalidRequest(f"bad settings: {exc}") from None
-    planner = Planner.load(settings.model)
+    try:
+        planner = Planner.load(settings.model, kernels=settings.kernels)
+    except ValueError as exc:  # kernels="native" where they are unavailable
+        raise InvalidRequest(str(exc)) from None
 
     engines: list = []
 
@@ -277,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile-cache-dir", type=Path,
                    help="persistent JAX compilation cache: restarts skip compiling (created if "
                         "missing; must be writable by the service and by nobody else)")
+    p.add_argument("--kernels", choices=KERNEL_CHOICES,
+                   help="planner implementation: the native CPU kernels, pure JAX, or auto "
+                        "(native where built and on the CPU; the default)")
     p.add_argument("--cors-origin", action="append", metavar="ORIGIN",
                    help="allow this origin (repeatable; default: CORS off)")
     p.set_defaults(run=_cmd_serve)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -60,6 +61,9 @@ class Settings(BaseSettings):
     compile_cache_dir: Path | None = Field(
         None, description="persistent JAX compilation cache (must be writable, and trusted: "
                           "JAX loads executables from it); None = off")
+    kernels: Literal[limits.KERNEL_CHOICES] = Field(  # type: ignore[valid-type]
+        limits.DEFAULT_KERNELS, description="planner implementation: auto, native or jax "
+                                            "(limits.KERNEL_CHOICES)")
     http: HttpSettings = Field(default_factory=HttpSettings)
     grpc: GrpcSettings = Field(default_factory=GrpcSettings)
     batcher: BatcherSettings = Field(default_factory=BatcherSettings)

@@ -49,6 +49,11 @@ DEFAULT_NUM_SAMPLES = 100
 MAX_REFINE_STEPS = 10
 # Row counts the planner compiles for (ahead of time at start-up); larger requests are split.
 BUCKET_SIZES: tuple[int, ...] = (1, 8, 64, 512, 4096)
+# Which implementation the planner compiles: "auto" = the native CPU kernels (trajgen.native) when
+# they are built and the backend is the CPU, else pure JAX; "native" = the kernels or an error at
+# start-up; "jax" = pure JAX (the reference functions, any backend).
+KERNEL_CHOICES: tuple[str, ...] = ("auto", "native", "jax")
+DEFAULT_KERNELS = "auto"
 # Compiled planner variants kept at once (each holds one executable per bucket); the least
 # recently used one beyond this is dropped and compiles again on its next use.
 MAX_COMPILED_VARIANTS = 32

@@ -219,8 +219,13 @@ def test_package_data_covers_every_data_file():
     globs = pyproject["tool"]["setuptools"]["package-data"]["trajgen"]
     package = ROOT / "service" / "trajgen"
     covered = {p for g in globs for p in package.glob(g) if p.is_file()}
+    # Not data either: the C++ sources that setup.py compiles into the wheel, and what they compile
+    # to (an editable install builds the kernel library in place).
+    setup_py = (ROOT / "setup.py").read_text()
+    compiled = {p for p in package.rglob("*.cc") if str(p.relative_to(ROOT)) in setup_py}
     data = {p for p in package.rglob("*") if p.is_file() and "__pycache__" not in p.parts
-            and p.suffix not in {".py", ".pyi", ".pyc"} and p.name != "py.typed"}
+            and p.suffix not in {".py", ".pyi", ".pyc", ".so"} and p.name != "py.typed"}
+    data -= compiled
     assert package / "models" / "default" / "weights.safetensors" in covered
     missing = sorted(str(p.relative_to(package)) for p in data - covered)
     assert not missing, (f"not package data, so not in the image: {missing}; add globs to "

@@ -28,9 +28,11 @@ from trajgen.engine.controls import SpeedProfile, columns_for, kind_of, widen
 from trajgen.errors import InvalidRequest
 from trajgen.limits import (
     BUCKET_SIZES,
+    DEFAULT_KERNELS,
     DEFAULT_NUM_SAMPLES,
     DEFAULT_VEHICLE,
     GOAL_COLUMNS,
+    KERNEL_CHOICES,
     PROFILE_COLUMNS,
     MAX_COMPILED_VARIANTS,
     MAX_NUM_SAMPLES,
@@ -43,9 +45,6 @@ from trajgen.model.artifact import bundled_model_dir, load_model
 from trajgen.model.predict import model_inputs, predict_params, serving_weights
 
 Array = jax.Array
-# Planner(kernels=...): "auto" = the native CPU kernels when they are built and the backend is the
-# CPU, else pure JAX; "native" = the kernels or an error; "jax" = pure JAX.
-KERNEL_CHOICES = ("auto", "native", "jax")
 
 
 @dataclass(frozen=True)
@@ -357,9 +356,9 @@ class Planner:
 
     def __init__(self, config: irbfn.IRBFNConfig, weights: irbfn.Params, metadata: dict[str, Any],
                  *, buckets: tuple[int, ...] = BUCKET_SIZES, path: Path | None = None,
-                 kernels: str = "auto") -> None:
-        """Args: kernels, one of KERNEL_CHOICES (see there). Raises ValueError for "native" where
-        the kernels are not available (not built, another backend, a shared-head model)."""
+                 kernels: str = DEFAULT_KERNELS) -> None:
+        """Args: kernels, one of `limits.KERNEL_CHOICES` (see there). Raises ValueError for
+        "native" where the kernels are unavailable (not built, another backend, a shared head)."""
         if kernels not in KERNEL_CHOICES:
             raise ValueError(f"kernels must be one of {KERNEL_CHOICES}, got {kernels!r}")
         self.config = config

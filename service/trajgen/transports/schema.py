@@ -586,6 +586,7 @@ def model_info(planner: Any, batcher: Any, settings: Any) -> dict[str, Any]:
         "architecture": {"kind": "IRBFN", "kernel": cfg.kernel, "head": cfg.head,
                          "inputs": list(cfg.input_names), "outputs": list(cfg.output_names),
                          "centres_per_region": cfg.centres_per_region,
+                         "kernels": "native" if planner.native else "jax",
                          "parameters": meta.get("training", {}).get("parameters")},
         "accuracy": {"train_mse": log[-1].get("train_mse"), "validation_mse": log[-1].get("val_mse")},
         "batching": {"bucket_sizes": list(planner.buckets),

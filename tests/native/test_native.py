@@ -90,7 +90,7 @@ def _goal_inputs(config: irbfn.IRBFNConfig, count: int, seed: int = 2) -> np.nda
 
 def _native_network(config: irbfn.IRBFNConfig, tables: native.NetTables):
     return lambda x: irbfn.apply_sparse_with(
-        config, x, lambda xn, regions: native.region_outputs(xn, regions, tables))
+        config, x, lambda xn, regions, gamma: native.region_outputs(xn, regions, gamma, tables))
 
 
 def test_network_equals_apply_sparse_in_float64(model):
@@ -129,10 +129,10 @@ def test_network_errors_are_reported_not_read_out_of_bounds(model):
     xn = jnp.zeros((3, config.num_inputs), jnp.float32)
     regions = jnp.array([[0] * 8, [5] * 8, [config.num_regions] * 8], jnp.int32)
     with pytest.raises(Exception, match="region index 1100 outside"):
-        jax.block_until_ready(native.region_outputs(xn, regions, tables))
+        jax.block_until_ready(native.region_outputs(xn, regions, jnp.ones(regions.shape), tables))
     short = tables._replace(bias=tables.bias[:-1])
     with pytest.raises(Exception, match="buffer sizes do not match"):
-        jax.block_until_ready(native.region_outputs(xn, regions[:2], short))
+        jax.block_until_ready(native.region_outputs(xn, regions[:2], jnp.ones((2, 8)), short))
 
 
 def test_network_refuses_derivatives_with_respect_to_its_weights(model):
@@ -141,8 +141,8 @@ def test_network_refuses_derivatives_with_respect_to_its_weights(model):
     xn = jnp.zeros((2, config.num_inputs), jnp.float32)
     regions = jnp.zeros((2, 8), jnp.int32)
     with pytest.raises(NotImplementedError, match="inputs of the network"):
-        jax.grad(lambda b: native.region_outputs(xn, regions, tables._replace(bias=b)).sum())(
-            tables.bias)
+        jax.grad(lambda b: native.region_outputs(xn, regions, jnp.ones((2, 8)),
+                                                 tables._replace(bias=b)).sum())(tables.bias)
 
 
 GOALS = np.array([

@@ -726,15 +726,17 @@ def apply_sparse_with(config: IRBFNConfig, x: Array, region_outputs: Any) -> Arr
     Args:
       config: the architecture.
       x: `(..., D)` raw inputs.
-      region_outputs: `(xn (n, D) normalised, regions (n, P)) -> (n, P, O)`, each region's head
-        output (bias included) in normalised output units.
+      region_outputs: `(xn (n, D) normalised, regions (n, P), gamma (n, P)) -> (n, P, O)`, each
+        region's head output (bias included) in normalised output units; it may give 0 where
+        gamma is negligible.
 
     Returns:
       `(..., O)` outputs in raw units.
     """
     x2, lead = _as_rows(config, x)
     regions, gamma = neighbour_regions(config, x2)
-    y = jnp.einsum("np,npo->no", gamma, region_outputs(normalise_inputs(config, x2), regions))
+    outputs = region_outputs(normalise_inputs(config, x2), regions, gamma)
+    y = jnp.einsum("np,npo->no", gamma, outputs)
     return denormalise_outputs(config, y).reshape(*lead, config.num_outputs)
 
 

@@ -48,7 +48,7 @@ def predict_params(config: irbfn.IRBFNConfig, params: irbfn.Params | native.NetT
     inputs = model_inputs(config, goals)
     if isinstance(params, native.NetTables):
         outputs = irbfn.apply_sparse_with(
-            config, inputs, lambda xn, regions: native.region_outputs(xn, regions, params))
+            config, inputs, lambda xn, regions, gamma: native.region_outputs(xn, regions, gamma, params))
     else:
         outputs = irbfn.apply_sparse(params, config, inputs)
     outputs = outputs.astype(goals.dtype)

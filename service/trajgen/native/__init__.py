@@ -45,7 +45,7 @@ _TARGETS = {
     ("spiral", True, np.dtype(np.float32)): "TrajgenSpiralJacF32",
     ("spiral", True, np.dtype(np.float64)): "TrajgenSpiralJacF64",
 }
-_ABI = 1  # kernels.cc's trajgen_native_abi()
+_ABI = 2  # kernels.cc's trajgen_native_abi()
 
 
 def library_path() -> Path | None:
@@ -131,45 +131,56 @@ def net_tables(params: dict[str, Any]) -> NetTables:
     )
 
 
-def _net_attrs(tables: NetTables, regions: Array) -> dict[str, np.int64]:
+def skip_below(dtype: Any) -> float:
+    """Pairs with gamma below this fraction of their row's largest gamma are not evaluated: half
+    an ulp of 1 in dtype (float32 6e-8, float64 1.1e-16)."""
+    return float(np.finfo(dtype).eps) / 2
+
+
+def _net_attrs(tables: NetTables, regions: Array, dtype: Any) -> dict[str, Any]:
     num_regions, inputs, centres = tables.centres.shape[-3:]
     return {"inputs": np.int64(inputs), "outputs": np.int64(tables.bias.shape[-1]),
             "centres_per_region": np.int64(centres), "num_regions": np.int64(num_regions),
-            "regions_per_row": np.int64(regions.shape[-1])}
+            "regions_per_row": np.int64(regions.shape[-1]),
+            "skip_below": np.float64(skip_below(dtype))}
 
 
-def _net(jacobian: bool, xn: Array, regions: Array, tables: NetTables):
+def _net(jacobian: bool, xn: Array, regions: Array, gamma: Array, tables: NetTables):
     (n, inputs), p, outputs = xn.shape, regions.shape[-1], tables.bias.shape[-1]
     results = [jax.ShapeDtypeStruct((n, p, outputs), xn.dtype),
                jax.ShapeDtypeStruct((n, p, outputs, inputs), xn.dtype)]
     tables = NetTables(*(jnp.asarray(t, xn.dtype) for t in tables))
-    return _call("irbfn", jacobian, xn.dtype, results, xn, regions.astype(jnp.int32), *tables,
-                 **_net_attrs(tables, regions))
+    return _call("irbfn", jacobian, xn.dtype, results, xn, regions.astype(jnp.int32),
+                 jnp.asarray(gamma, xn.dtype), *tables, **_net_attrs(tables, regions, xn.dtype))
 
 
 @jax.custom_jvp
-def region_outputs(xn: Array, regions: Array, tables: NetTables) -> Array:
+def region_outputs(xn: Array, regions: Array, gamma: Array, tables: NetTables) -> Array:
     """Each neighbour region's head output at normalised inputs (bias included).
 
-    `irbfn.apply_sparse` is sum_p gamma[n, p] * region_outputs(...)[n, p], denormalised.
+    `irbfn.apply_sparse` is sum_p gamma[n, p] * region_outputs(...)[n, p], denormalised. A pair
+    whose gamma is below `skip_below(dtype)` of its row's largest is not evaluated and gives 0:
+    its term is below half an ulp of the largest term (about half the pairs of a typical input).
 
     Args:
       xn: `(n, D)` normalised inputs, float32 or float64.
       regions: `(n, P)` int region indices (`irbfn.neighbour_regions`).
+      gamma: `(n, P)` their indicators (only which pairs to skip; not differentiated: the choice
+        is piecewise constant).
       tables: `NetTables` (cast to xn's dtype).
     Returns:
       `(n, P, O)` in xn's dtype.
     """
-    return _net(False, xn, regions, tables)
+    return _net(False, xn, regions, gamma, tables)
 
 
 @functools.partial(region_outputs.defjvp, symbolic_zeros=True)
 def _region_outputs_jvp(primals, tangents):
-    xn, regions, tables = primals
-    d_xn, _, d_tables = tangents
+    xn, regions, gamma, tables = primals
+    d_xn, _, _, d_tables = tangents
     _require_zero_tangents(jax.tree.leaves(d_tables, is_leaf=lambda t: isinstance(t, SymbolicZero)),
                            "inputs of the network")
-    out, jac = _net(True, xn, regions, tables)
+    out, jac = _net(True, xn, regions, gamma, tables)
     if isinstance(d_xn, SymbolicZero):
         return out, jnp.zeros_like(out)
     return out, jnp.einsum("npod,nd->npo", jac, d_xn)

@@ -10,14 +10,16 @@
 // method adds to unbatched arguments are fine; a mismatch is an InvalidArgument error, and so is a
 // region index outside the table, never a read out of bounds.
 
+#include <algorithm>
 #include <atomic>
+#include <condition_variable>
 #include <cmath>
 #include <cstddef>
 #include <cstdint>
 #include <limits>
 #include <memory>
+#include <mutex>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -45,10 +47,16 @@ ffi::Error SizeError(const char* what) {
 //   phi_k = 1 / (1 + sum_d z_d^2)                       (inverse quadratic kernel)
 //   out[n, p, o] = bias[r, o] + sum_k weights[r, o, k] phi_k,   r = regions[n, p]
 //   jac[n, p, o, d] = sum_k weights[r, o, k] (-2 phi_k^2 z_d inv_widths[r, d, k])
+//
+// A pair whose indicator gamma[n, p] is below skip_below * max_p gamma[n, p] is not evaluated:
+// its out (and jac) is 0. Its term gamma * out in the network's sum is then below that fraction
+// of the largest term (for the serving dtype, half an ulp), and about half the pairs of a typical
+// input are such (the indicator falls off as exp(-2 zeta distance) beyond a cell's edge).
 
 struct Net {
   const void* xn;
   const int32_t* regions;
+  const void* gamma;
   const void* centres;
   const void* inv_widths;
   const void* weights;
@@ -183,74 +191,97 @@ TRAJGEN_CLONES void NetRangeF64(const Net& s, const int64_t* order, int64_t begi
 
 // Runs fn(begin, end) over [0, total) in chunks, on the calling thread and, when the batch is
 // large enough to pay for it, on one task of XLA's intra-op thread pool. The task may start late
-// or never (a busy pool): chunks are claimed from a shared counter, the caller waits only for
-// chunks that were claimed, and a task that starts after the last chunk touches nothing but the
-// shared counters, which it co-owns.
+// or never (the pool's threads may be running other parts of the same program): chunks are claimed
+// from a shared counter, so the caller does whatever the task has not claimed, then sleeps (not
+// spins: on a 2-core machine a spinning thread takes the core the task needs) until the chunks
+// the task claimed are done. A task that starts after the last chunk touches only the shared
+// counters, which it co-owns.
 template <typename F>
 void Parallel(ffi::ThreadPool& pool, int64_t total, int64_t min_per_task, F fn) {
-  const int64_t threads = pool.num_threads();
-  if (threads < 1 || total < 2 * min_per_task) {
+  if (pool.num_threads() < 1 || total < 2 * min_per_task) {
     fn(0, total);
     return;
   }
   struct Shared {
-    std::atomic<int64_t> next{0}, done{0};
+    std::atomic<int64_t> next{0};
+    int64_t done = 0;  // guarded by mutex
+    std::mutex mutex;
+    std::condition_variable finished;
   };
   const int64_t chunk = std::max<int64_t>(min_per_task / 4, 1);
   const int64_t chunks = (total + chunk - 1) / chunk;
   auto shared = std::make_shared<Shared>();
-  auto work = [shared, chunk, chunks, total, &fn] {
-    for (int64_t i; (i = shared->next.fetch_add(1)) < chunks;) {
-      fn(i * chunk, std::min(total, (i + 1) * chunk));
-      shared->done.fetch_add(1, std::memory_order_release);
-    }
+  auto run = [chunk, chunks, total](Shared& sh, F& work) {
+    int64_t ran = 0;
+    for (int64_t i; (i = sh.next.fetch_add(1)) < chunks; ++ran)
+      work(i * chunk, std::min(total, (i + 1) * chunk));
+    if (ran == 0) return;
+    std::lock_guard<std::mutex> lock(sh.mutex);
+    sh.done += ran;
+    if (sh.done == chunks) sh.finished.notify_all();
   };
-  // The pool task holds the counters, never fn's captures, past its last claimed chunk.
-  pool.Schedule([shared, chunk, chunks, total, fnp = &fn]() {
-    for (int64_t i; (i = shared->next.fetch_add(1)) < chunks;) {
-      (*fnp)(i * chunk, std::min(total, (i + 1) * chunk));
-      shared->done.fetch_add(1, std::memory_order_release);
-    }
-  });
-  work();
-  while (shared->done.load(std::memory_order_acquire) < chunks) std::this_thread::yield();
+  pool.Schedule([shared, run, fnp = &fn] { run(*shared, *fnp); });
+  run(*shared, fn);
+  std::unique_lock<std::mutex> lock(shared->mutex);
+  shared->finished.wait(lock, [&] { return shared->done == chunks; });
 }
 
 template <ffi::DataType DT>
 ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                   ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
-                   ffi::Buffer<DT> bias, int64_t inputs, int64_t outputs,
-                   int64_t centres_per_region, int64_t num_regions, int64_t per_row,
-                   ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT>* jac) {
+                   ffi::Buffer<DT> gamma, ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths,
+                   ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
+                   int64_t outputs, int64_t centres_per_region, int64_t num_regions,
+                   int64_t per_row, double skip_below, ffi::ResultBuffer<DT> out,
+                   ffi::ResultBuffer<DT>* jac) {
+  using T = ffi::NativeType<DT>;
   if (inputs <= 0 || outputs <= 0 || centres_per_region <= 0 || num_regions <= 0 || per_row <= 0)
     return SizeError("irbfn: every size attribute must be positive");
   const auto table = static_cast<size_t>(num_regions * centres_per_region);
   const size_t rows = xn.element_count() / static_cast<size_t>(inputs);
   const size_t pairs = rows * static_cast<size_t>(per_row);
   if (xn.element_count() != rows * inputs || regions.element_count() != pairs ||
+      gamma.element_count() != pairs ||
       centres.element_count() != table * inputs || inv_widths.element_count() != table * inputs ||
       weights.element_count() != table * outputs ||
       bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
       out->element_count() != pairs * outputs ||
       (jac != nullptr && (*jac)->element_count() != pairs * outputs * inputs))
     return SizeError("irbfn: buffer sizes do not match the attributes");
-  Net s{xn.untyped_data(), regions.typed_data(), centres.untyped_data(),
+  Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(), centres.untyped_data(),
         inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
         out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
         static_cast<int64_t>(rows), per_row, inputs, outputs, centres_per_region, num_regions};
-  // Counting sort of the pairs by region.
+  // Which pairs to evaluate (see skip_below), then a counting sort of those by region.
+  const T* g = gamma.typed_data();
+  T* o = static_cast<T*>(s.out);
+  T* jv = static_cast<T*>(s.jac);
+  std::vector<char> keep(pairs);
   std::vector<int64_t> start(num_regions + 1, 0);
-  for (size_t i = 0; i < pairs; ++i) {
-    const int64_t r = s.regions[i];
-    if (r < 0 || r >= num_regions)
-      return SizeError(("irbfn: region index " + std::to_string(r) + " outside [0, " +
-                        std::to_string(num_regions) + ")").c_str());
-    ++start[r + 1];
+  for (size_t row = 0; row < rows; ++row) {
+    T largest = T(0);
+    for (int64_t p = 0; p < per_row; ++p) largest = std::max(largest, g[row * per_row + p]);
+    const T floor = static_cast<T>(skip_below) * largest;
+    for (int64_t p = 0; p < per_row; ++p) {
+      const size_t i = row * per_row + p;
+      const int64_t r = s.regions[i];
+      if (r < 0 || r >= num_regions)
+        return SizeError(("irbfn: region index " + std::to_string(r) + " outside [0, " +
+                          std::to_string(num_regions) + ")").c_str());
+      keep[i] = !(g[i] < floor);  // NaN gamma: evaluated (and NaN comes out)
+      if (keep[i]) {
+        ++start[r + 1];
+        continue;
+      }
+      for (int64_t q = 0; q < outputs; ++q) o[i * outputs + q] = T(0);
+      for (int64_t q = 0; jv != nullptr && q < outputs * inputs; ++q) jv[i * outputs * inputs + q] = T(0);
+    }
   }
   for (int64_t r = 0; r < num_regions; ++r) start[r + 1] += start[r];
-  std::vector<int64_t> order(pairs), next(start.begin(), start.end() - 1);
-  for (size_t i = 0; i < pairs; ++i) order[next[s.regions[i]]++] = static_cast<int64_t>(i);
-  Parallel(pool, static_cast<int64_t>(pairs), 1024, [&](int64_t begin, int64_t end) {
+  const int64_t kept = start[num_regions];
+  std::vector<int64_t> order(kept), next(start.begin(), start.end() - 1);
+  for (size_t i = 0; i < pairs; ++i)
+    if (keep[i]) order[next[s.regions[i]]++] = static_cast<int64_t>(i);
+  Parallel(pool, kept, 1024, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
       NetRangeF32(s, order.data(), begin, end);
     } else {
@@ -262,22 +293,23 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
 
 template <ffi::DataType DT>
 ffi::Error NetValue(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                    ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
-                    ffi::Buffer<DT> bias, int64_t inputs, int64_t outputs,
-                    int64_t centres_per_region, int64_t num_regions, int64_t per_row,
-                    ffi::ResultBuffer<DT> out) {
-  return NetImpl<DT>(pool, xn, regions, centres, inv_widths, weights, bias, inputs, outputs,
-                     centres_per_region, num_regions, per_row, out, nullptr);
+                    ffi::Buffer<DT> gamma, ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths,
+                    ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
+                    int64_t outputs, int64_t centres_per_region, int64_t num_regions,
+                    int64_t per_row, double skip_below, ffi::ResultBuffer<DT> out) {
+  return NetImpl<DT>(pool, xn, regions, gamma, centres, inv_widths, weights, bias, inputs,
+                     outputs, centres_per_region, num_regions, per_row, skip_below, out, nullptr);
 }
 
 template <ffi::DataType DT>
 ffi::Error NetJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                       ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths,
-                       ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
-                       int64_t outputs, int64_t centres_per_region, int64_t num_regions,
-                       int64_t per_row, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac) {
-  return NetImpl<DT>(pool, xn, regions, centres, inv_widths, weights, bias, inputs, outputs,
-                     centres_per_region, num_regions, per_row, out, &jac);
+                       ffi::Buffer<DT> gamma, ffi::Buffer<DT> centres,
+                       ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
+                       ffi::Buffer<DT> bias, int64_t inputs, int64_t outputs,
+                       int64_t centres_per_region, int64_t num_regions, int64_t per_row,
+                       double skip_below, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac) {
+  return NetImpl<DT>(pool, xn, regions, gamma, centres, inv_widths, weights, bias, inputs,
+                     outputs, centres_per_region, num_regions, per_row, skip_below, out, &jac);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -519,6 +551,7 @@ ffi::Error SpiralJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buf
       .Ctx<ffi::ThreadPool>()                         \
       .Arg<ffi::Buffer<DT>>()       /* xn (n, D) */   \
       .Arg<ffi::Buffer<ffi::S32>>() /* regions (n, P) */ \
+      .Arg<ffi::Buffer<DT>>()       /* gamma (n, P) */ \
       .Arg<ffi::Buffer<DT>>()       /* centres (R, D, K) */ \
       .Arg<ffi::Buffer<DT>>()       /* inv_widths (R, D, K) */ \
       .Arg<ffi::Buffer<DT>>()       /* weights (R, O, K) */ \
@@ -528,6 +561,7 @@ ffi::Error SpiralJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buf
       .Attr<int64_t>("centres_per_region")            \
       .Attr<int64_t>("num_regions")                   \
       .Attr<int64_t>("regions_per_row")               \
+      .Attr<double>("skip_below")                     \
       .Ret<ffi::Buffer<DT>>() /* out (n, P, O) */
 
 #define TRAJGEN_SPIRAL_BINDING(DT)                    \
@@ -562,4 +596,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralJacF64, SpiralJacobian<ffi::F64>,
                               TRAJGEN_SPIRAL_BINDING(ffi::F64).Ret<ffi::Buffer<ffi::F64>>());
 
 // A C symbol that the Python side reads to check it loaded this file's library.
-extern "C" int trajgen_native_abi() { return 1; }
+extern "C" int trajgen_native_abi() { return 2; }

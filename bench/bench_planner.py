@@ -91,7 +91,9 @@ TARGET_BATCHING = 10.0
 # Timed calls: rounds of the interleaved loop ("fast": every fast call runs once per round), how
 # often the slow ones run in them (solve, dense, jac), 1-goal requests per engine caller, and how
 # many noisy copies of set P there are (one per round).
-FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "requests": 20, "pool": 200}
+# requests: per caller; 100 x 64 callers keeps the batched round above 0.3 s (20 gave ~0.1 s,
+# where one scheduler hiccup moved the ratio by 20 %).
+FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "requests": 100, "pool": 200}
 QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "requests": 5, "pool": 30}
 
 

@@ -371,6 +371,27 @@ def test_full_batch_does_not_wait_for_the_delay() -> None:
     asyncio.run(scenario())
 
 
+@pytest.mark.timeout(30)
+def test_rows_that_fill_the_waiting_batch_wake_the_device() -> None:
+    # The device thread sleeps out the head's delay and is woken only by a request that can end
+    # that wait: here the second request fills the batch, and other keys' rows do not wake it.
+    async def scenario() -> None:
+        device = SpiralDevice()
+        async with running(device, max_batch_rows=8, max_delay_s=10.0) as batcher:
+            started = time.monotonic()
+            first = asyncio.create_task(batcher.submit(goals_of(4), "k"))
+            await asyncio.sleep(0.1)
+            other = asyncio.create_task(batcher.submit(goals_of(8), "other"))
+            await asyncio.sleep(0.1)
+            assert device.calls == []  # the head's batch is not full yet: still waiting
+            second = asyncio.create_task(batcher.submit(goals_of(4), "k"))
+            await asyncio.gather(first, second, other)
+            assert time.monotonic() - started < 5.0
+        assert [(key, len(rows)) for key, rows in device.calls] == [("k", 8), ("other", 8)]
+
+    asyncio.run(scenario())
+
+
 # ---------------------------------------------------------------- bounded queue and admission
 
 

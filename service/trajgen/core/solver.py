@@ -117,6 +117,9 @@ def as_goal_array(goals: object, *, dtype: type = np.float64) -> np.ndarray:
     Raises:
       InvalidRequest: wrong shape, or a value that is not a finite number (names row and column).
     """
+    if (isinstance(goals, np.ndarray) and goals.dtype == dtype and goals.ndim == 2
+            and goals.shape[1] == len(GOAL_COLUMNS) and len(goals) and np.isfinite(goals).all()):
+        return goals.copy()  # already what this returns (the common case of the batcher's callers)
     try:
         arr = np.asarray(goals, dtype=np.float64)
     except (TypeError, ValueError) as exc:

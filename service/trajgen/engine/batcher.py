@@ -36,6 +36,9 @@ ROW_TIME_WINDOW = 16
 JOIN_TIMEOUT_S = 1.0
 
 
+_IDLE = object()  # Batcher._waiting_on: the device thread waits with nothing queued
+
+
 class Priority(enum.IntEnum):
     """Queue class of a request: queued REALTIME rows are dispatched before any BULK row."""
 
@@ -356,6 +359,10 @@ class Batcher:
         self._running: list[_Request] = []
         self._running_rows = 0
         self._running_since = 0.0
+        # What the device thread waits for on the condition, so that submit wakes it only when a
+        # new request can end the wait: _IDLE (nothing queued), the head request whose batching
+        # delay it sleeps out, or None (not waiting: it looks at the queue before it next waits).
+        self._waiting_on: _Request | object | None = None
         self._progress_at = time.monotonic()
         self._timings: collections.deque[tuple[float, int]] = collections.deque()
         self._timed_s = 0.0
@@ -487,8 +494,26 @@ class Batcher:
             )
             self._seq += 1
             self._enqueue(request, now)
-            self._cond.notify()
+            if self._wakes_device(request):
+                self._cond.notify()
         return await self._wait(request)
+
+    def _wakes_device(self, request: _Request) -> bool:
+        """Whether the device thread's wait can end with this request queued. Under the lock.
+
+        Sleeping out the head's batching delay, it only needs waking when the request comes
+        before the head (a higher priority) or fills the head's batch. Notifying on every
+        submit would wake it once per request, each time taking the lock and the GIL from the
+        event loop, which under many small requests costs more than the batching saves.
+        """
+        head = self._waiting_on
+        if head is None:
+            return False
+        if head is _IDLE:
+            return True
+        return (request.priority < head.priority
+                or (request.key == head.key
+                    and self._key_rows.get(head.key, 0) >= self._config.max_batch_rows))
 
     def _admit(self, rows: int, priority: Priority, timeout_s: float, now: float) -> None:
         """Raise Overloaded if the request does not fit or cannot finish in time. Under the lock."""
@@ -670,6 +695,14 @@ class Batcher:
             return self._queued_rows == 0 or now >= self._drain_deadline
         return False
 
+    def _wait_on(self, what: _Request | object, timeout: float | None = None) -> None:
+        """Wait on the condition, saying what for (see `_wakes_device`). Under the lock."""
+        self._waiting_on = what
+        try:
+            self._cond.wait(timeout=timeout)
+        finally:
+            self._waiting_on = None
+
     def _next_batch(self) -> _Batch | None:
         """Block until a batch is due and take it; None when the thread should exit."""
         with self._cond:
@@ -682,12 +715,12 @@ class Batcher:
                     for by_key in self._queues.values():
                         by_key.clear()  # nothing is queued, so only retired entries remain
                     self._progress_at = now
-                    self._cond.wait()
+                    self._wait_on(_IDLE)
                     continue
                 due = head.submitted_at + self._config.max_delay_s
                 full = self._key_rows.get(head.key, 0) >= self._config.max_batch_rows
                 if now < due and not full and self._state is _State.RUNNING:
-                    self._cond.wait(timeout=due - now)
+                    self._wait_on(head, timeout=due - now)
                     continue
                 segments, expired = self._take(head.key, now)
                 if expired:

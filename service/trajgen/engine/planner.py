@@ -379,6 +379,7 @@ class Planner:
         # Variant or ("vjp", Variant) -> jitted function, least recently used first
         self._fns: OrderedDict[object, Any] = OrderedDict()
         self._warm: set[tuple[Variant, int]] = set()  # (variant, bucket) pairs compiled
+        self._warm_everywhere: frozenset[Variant] = frozenset()  # variants warm in every bucket
         self._lock = threading.Lock()
         self.compiles = 0  # how many (bucket, variant) shapes were compiled; tests check it
 
@@ -402,6 +403,7 @@ class Planner:
                 while len(self._fns) > MAX_COMPILED_VARIANTS:
                     evicted, _ = self._fns.popitem(last=False)
                     self._warm = {pair for pair in self._warm if pair[0] != evicted}
+                    self._warm_everywhere = self._warm_everywhere - {evicted}
             return self._fns[key]
 
     def bucket_of(self, rows: int) -> int:
@@ -415,10 +417,12 @@ class Planner:
     def is_warm(self, variant: Variant, rows: int | None = None) -> bool:
         """Running `variant` costs no compilation: for every bucket, or for `rows` rows.
 
-        No lock: it runs for every request, and `_warm` is only ever replaced or added to.
+        No lock: it runs for every request, and `_warm` and `_warm_everywhere` are only ever
+        replaced or added to.
         """
-        warm = self._warm
-        return variant in self._fns and all((variant, size) in warm for size in self._sizes(rows))
+        if rows is None:
+            return variant in self._warm_everywhere and variant in self._fns
+        return variant in self._fns and (variant, self.bucket_of(rows)) in self._warm
 
     def run_bucket(self, rows: np.ndarray, variant: Variant) -> tuple[dict[str, np.ndarray], int]:
         """Plan up to the largest bucket of float32 rows, padded to their bucket.
@@ -462,6 +466,9 @@ class Planner:
                 with self._lock:
                     if variant in self._fns:
                         self._warm.add((variant, size))
+            with self._lock:
+                if variant in self._fns and all((variant, b) in self._warm for b in self.buckets):
+                    self._warm_everywhere = self._warm_everywhere | {variant}
 
     def generate(self, goals: object, num_samples: int = DEFAULT_NUM_SAMPLES, jacobians: bool = False,
                  refine_steps: int = 0, vehicle: VehicleProfile | None = None, *,

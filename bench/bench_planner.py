@@ -272,7 +272,8 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
         "generate": (lambda g: planner.generate(g, num_samples=NUM_SAMPLES), 1),
         "params_only": (lambda g: planner.run_bucket(g, Variant(num_samples=0)), 1),
         "jax_run_bucket": (lambda g: reference.run_bucket(g, plain), 1),
-        "network_only": (lambda g: blocking(net_fn, serving, jnp.asarray(g)), 1),
+        # numpy in, as run_bucket passes it (jnp.asarray first would add ~0.15 ms)
+        "network_only": (lambda g: blocking(net_fn, serving, g), 1),
         "states_only": (lambda g: blocking(states_fn, params0), 1),
         "refined": (lambda g: planner.run_bucket(g, Variant(num_samples=0, refine_steps=k)), 1),
         "refined_states": (lambda g: planner.run_bucket(g, Variant(NUM_SAMPLES, refine_steps=k)),

@@ -46,8 +46,20 @@ def test_serve_help_names_its_flags(capsys):
     assert info.value.code == 0
     out = capsys.readouterr().out
     for flag in ("--host", "--http-port", "--grpc-port", "--model", "--max-queue-rows",
-                 "TRAJGEN_API_TOKEN"):
+                 "--kernels", "TRAJGEN_API_TOKEN"):
         assert flag in out
+
+
+def test_serve_takes_the_kernels_from_flag_or_environment(monkeypatch):
+    from trajgen.cli import _serve_overrides, build_parser
+    from trajgen.config import Settings
+
+    args = build_parser().parse_args(["serve", "--kernels", "jax"])
+    assert Settings(**_serve_overrides(args)).kernels == "jax"
+    monkeypatch.setenv("TRAJGEN_KERNELS", "native")
+    assert Settings(**_serve_overrides(build_parser().parse_args(["serve"]))).kernels == "native"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--kernels", "fast"])
 
 
 def test_solve_writes_the_documented_columns(tmp_path, capsys):

@@ -125,6 +125,7 @@ def test_get_model(service):
     assert response.model.name
     assert response.info["limits"]["max_goals_per_request"] == 4096
     assert list(response.info["batching"]["bucket_sizes"]) == list(TEST_BUCKETS)
+    assert response.info["architecture"]["kernels"] == "native"
 
 
 GOOD = dict(x=5.0, y=1.0, theta=0.2)

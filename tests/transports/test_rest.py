@@ -288,6 +288,7 @@ def test_model_metrics_docs(service):
     assert model["trained_domain"]["inputs"] == ["x", "y", "theta", "kappa0"]
     assert model["batching"]["bucket_sizes"] == list(TEST_BUCKETS)
     assert model["accuracy"]["validation_mse"] > 0
+    assert model["architecture"]["kernels"] == "native"  # the CPU kernels are built here
     assert len(model["model"]["version"]) == 12  # from the weights' SHA-256
     metrics = _get(service.url + "/metrics")
     assert metrics.status_code == 200

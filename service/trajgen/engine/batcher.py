@@ -752,9 +752,12 @@ class Batcher:
                 error = exc
         finished_at = time.monotonic()
         compute_s = finished_at - started
-        # Copy each request's rows out now: run_batch may reuse its output buffers next batch.
+        # Copy the outputs now, once per array (run_batch may reuse its buffers next batch), and
+        # give each request views of its rows: a copy per request and array held the GIL, and so
+        # the event loop, for ~1 us each, which adds up under many small requests.
+        arrays = {name: a.copy() for name, a in arrays.items()}
         pieces = [
-            {name: a[s.offset : s.offset + s.stop - s.start].copy() for name, a in arrays.items()}
+            {name: a[s.offset : s.offset + s.stop - s.start] for name, a in arrays.items()}
             for s in batch.segments
         ]
         settlements: list[_Settlement] = []

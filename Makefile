@@ -40,11 +40,11 @@ proto: $(STAMP)
 	$(PY) -m trajgen.transports.proto.generate
 	$(PY) -m trajgen_client._proto.generate
 
-test: $(STAMP) system-deps
+test: system-deps $(STAMP)  # system-deps first: its g++ builds the native kernels (setup.py)
 	$(PY) -m pytest
 
 # Only the client tests (Python, Node via npm ci, C++ via cmake).
-test-clients: $(STAMP) system-deps
+test-clients: system-deps $(STAMP)
 	$(PY) -m pytest tests/clients
 
 # Every speed benchmark, each beside its baseline; each rewrites its section of docs/benchmarks.md.

@@ -69,9 +69,11 @@ def test_state_jacobians_equal_forward_mode_through_sample_states():
                                    rtol=1e-10, atol=1e-10)
 
 
-def test_states_reject_bad_sample_counts():
+def test_states_reject_bad_sample_counts_and_dtypes():
     with pytest.raises(ValueError, match="num_samples"):
         native.sample_states(jnp.ones((2, 5)), 1)
+    with pytest.raises(ValueError, match="float32 or float64, got bfloat16"):
+        native.sample_states(jnp.ones((2, 5), jnp.bfloat16), 3)
 
 
 @pytest.fixture(scope="module")

@@ -85,13 +85,21 @@ def unavailable_reason() -> str | None:
     return _load()
 
 
-def _call(kernel: str, jacobian: bool, dtype: Any, results: list[jax.ShapeDtypeStruct], *args,
-          **attrs):
+def _target(kernel: str, jacobian: bool, dtype: Any) -> str:
+    """The FFI target of a kernel for dtype. Raises RuntimeError (not loaded), ValueError (dtype)."""
     reason = _load()
     if reason is not None:
         raise RuntimeError(f"trajgen's native kernels are unavailable: {reason}")
-    target = _TARGETS[(kernel, jacobian, np.dtype(dtype))]
-    fn = jax.ffi.ffi_call(target, results if jacobian else results[0], vmap_method="expand_dims")
+    target = _TARGETS.get((kernel, jacobian, np.dtype(dtype)))
+    if target is None:
+        raise ValueError(f"trajgen's native kernels take float32 or float64, got {np.dtype(dtype)}")
+    return target
+
+
+def _call(target: str, results: list[jax.ShapeDtypeStruct], *args, **attrs):
+    """The kernel's outputs: results[0] alone, or all of them for a Jacobian target."""
+    single = len(results) == 1
+    fn = jax.ffi.ffi_call(target, results[0] if single else results, vmap_method="expand_dims")
     return fn(*args, **attrs)
 
 
@@ -146,11 +154,12 @@ def _net_attrs(tables: NetTables, regions: Array, dtype: Any) -> dict[str, Any]:
 
 
 def _net(jacobian: bool, xn: Array, regions: Array, gamma: Array, tables: NetTables):
+    target = _target("irbfn", jacobian, xn.dtype)
     (n, inputs), p, outputs = xn.shape, regions.shape[-1], tables.bias.shape[-1]
     results = [jax.ShapeDtypeStruct((n, p, outputs), xn.dtype),
-               jax.ShapeDtypeStruct((n, p, outputs, inputs), xn.dtype)]
+               jax.ShapeDtypeStruct((n, p, outputs, inputs), xn.dtype)][: 2 if jacobian else 1]
     tables = NetTables(*(jnp.asarray(t, xn.dtype) for t in tables))
-    return _call("irbfn", jacobian, xn.dtype, results, xn, regions.astype(jnp.int32),
+    return _call(target, results, xn, regions.astype(jnp.int32),
                  jnp.asarray(gamma, xn.dtype), *tables, **_net_attrs(tables, regions, xn.dtype))
 
 
@@ -211,10 +220,11 @@ def _trig_attrs(dtype: Any) -> dict[str, np.ndarray]:
 
 def _states(jacobian: bool, params: Array, num_samples: int):
     lead, dtype = params.shape[:-1], params.dtype
+    target = _target("spiral", jacobian, dtype)
     *tables, per_gap = _sampling_tables(num_samples)
     results = [jax.ShapeDtypeStruct((*lead, num_samples, 5), dtype),
-               jax.ShapeDtypeStruct((*lead, num_samples, 4, 5), dtype)]
-    return _call("spiral", jacobian, dtype, results, params,
+               jax.ShapeDtypeStruct((*lead, num_samples, 4, 5), dtype)][: 2 if jacobian else 1]
+    return _call(target, results, params,
                  *(jnp.asarray(t, dtype) for t in tables),
                  samples=np.int64(num_samples), per_gap=np.int64(per_gap), **_trig_attrs(dtype))
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -167,6 +169,16 @@ def test_planner_picks_the_kernels(planners):
     assert Planner.load(buckets=(8,)).native  # "auto" on a CPU with the kernels built
     with pytest.raises(ValueError, match="kernels must be one of"):
         Planner.load(buckets=(8,), kernels="fast")
+
+
+def test_architectures_the_kernel_does_not_compute_run_in_pure_jax(model):
+    # The kernel computes per-region heads of inverse quadratic kernels; a Gaussian-kernel model
+    # must not be served by it ("auto" falls back, "native" refuses).
+    config, params = model
+    gaussian = dataclasses.replace(config, kernel="gaussian")
+    assert not Planner(gaussian, params, {}, buckets=(8,)).native
+    with pytest.raises(ValueError, match="inverse quadratic kernel only, not 'gaussian'"):
+        Planner(gaussian, params, {}, buckets=(8,), kernels="native")
 
 
 @pytest.mark.parametrize("variant", [Variant(num_samples=30), Variant(num_samples=0),

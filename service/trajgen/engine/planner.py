@@ -42,7 +42,12 @@ from trajgen.limits import (
 )
 from trajgen.model import irbfn
 from trajgen.model.artifact import bundled_model_dir, load_model
-from trajgen.model.predict import model_inputs, predict_params, serving_weights
+from trajgen.model.predict import (
+    model_inputs,
+    native_unsupported,
+    predict_params,
+    serving_weights,
+)
 
 Array = jax.Array
 
@@ -366,8 +371,8 @@ class Planner:
         why_not = native.unavailable_reason()
         if why_not is None and jax.default_backend() != "cpu":
             why_not = f"they are CPU kernels and the backend is {jax.default_backend()}"
-        if why_not is None and config.head != "per_region":
-            why_not = f"they cover per-region heads only, not {config.head!r}"
+        if why_not is None:
+            why_not = native_unsupported(config)
         if kernels == "native" and why_not is not None:
             raise ValueError(f"kernels='native', but the native kernels are unavailable: {why_not}")
         self.native = kernels != "jax" and why_not is None

@@ -17,17 +17,28 @@ def model_inputs(config: irbfn.IRBFNConfig, goals: Array) -> Array:
     return goals[:, jnp.array([GOAL_COLUMNS.index(name) for name in config.input_names])]
 
 
+def native_unsupported(config: irbfn.IRBFNConfig) -> str | None:
+    """Why the native kernel cannot evaluate this architecture, or None: it computes per-region
+    heads of inverse quadratic kernels (the paper's, and the bundled model's)."""
+    if config.head != "per_region":
+        return f"it covers per-region heads only, not {config.head!r}"
+    if config.kernel != "inverse_quadratic":
+        return f"it covers the inverse quadratic kernel only, not {config.kernel!r}"
+    return None
+
+
 def serving_weights(config: irbfn.IRBFNConfig, params: irbfn.Params, *, use_native: bool
                     ) -> irbfn.Params | native.NetTables:
     """What `predict_params` takes: the params dict (pure JAX) or the native kernel's tables.
 
     Raises:
-      ValueError: use_native for a model the kernel does not cover (a shared head).
+      ValueError: use_native for an architecture the kernel does not cover.
     """
     if not use_native:
         return params
-    if config.head != "per_region":
-        raise ValueError(f"the native kernel covers per-region heads only, not {config.head!r}")
+    why_not = native_unsupported(config)
+    if why_not is not None:
+        raise ValueError(f"the native kernel cannot serve this model: {why_not}")
     return native.net_tables(params)
 
 

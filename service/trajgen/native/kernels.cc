@@ -211,17 +211,18 @@ void Parallel(ffi::ThreadPool& pool, int64_t total, int64_t min_per_task, F fn) 
   const int64_t chunk = std::max<int64_t>(min_per_task / 4, 1);
   const int64_t chunks = (total + chunk - 1) / chunk;
   auto shared = std::make_shared<Shared>();
-  auto run = [chunk, chunks, total](Shared& sh, F& work) {
+  // `work` is only dereferenced for a claimed chunk: a late task never touches the caller's fn.
+  auto run = [chunk, chunks, total](Shared& sh, F* work) {
     int64_t ran = 0;
     for (int64_t i; (i = sh.next.fetch_add(1)) < chunks; ++ran)
-      work(i * chunk, std::min(total, (i + 1) * chunk));
+      (*work)(i * chunk, std::min(total, (i + 1) * chunk));
     if (ran == 0) return;
     std::lock_guard<std::mutex> lock(sh.mutex);
     sh.done += ran;
     if (sh.done == chunks) sh.finished.notify_all();
   };
-  pool.Schedule([shared, run, fnp = &fn] { run(*shared, *fnp); });
-  run(*shared, fn);
+  pool.Schedule([shared, run, work = &fn] { run(*shared, work); });
+  run(*shared, &fn);
   std::unique_lock<std::mutex> lock(shared->mutex);
   shared->finished.wait(lock, [&] { return shared->done == chunks; });
 }
@@ -272,8 +273,8 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
         ++start[r + 1];
         continue;
       }
-      for (int64_t q = 0; q < outputs; ++q) o[i * outputs + q] = T(0);
-      for (int64_t q = 0; jv != nullptr && q < outputs * inputs; ++q) jv[i * outputs * inputs + q] = T(0);
+      std::fill(o + i * outputs, o + (i + 1) * outputs, T(0));
+      if (jv != nullptr) std::fill(jv + i * outputs * inputs, jv + (i + 1) * outputs * inputs, T(0));
     }
   }
   for (int64_t r = 0; r < num_regions; ++r) start[r + 1] += start[r];

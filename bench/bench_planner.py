@@ -147,9 +147,9 @@ def build_states_fn(serving_weights, num_samples: int):
     with these serving weights (the native kernel beside native weights)."""
     import jax
 
-    from trajgen.engine.planner import _states_fn
+    from trajgen.engine.planner import states_fn
 
-    sample = _states_fn(serving_weights)
+    sample = states_fn(serving_weights)
     return jax.jit(lambda params: sample(params, num_samples))
 
 

@@ -164,7 +164,7 @@ def uses_native(weights: irbfn.Params | native.NetTables) -> bool:
     return isinstance(weights, native.NetTables)
 
 
-def _states_fn(weights: irbfn.Params | native.NetTables):
+def states_fn(weights: irbfn.Params | native.NetTables):
     """`(params (..., 5), num_samples) -> (..., S, 5)`: the sampler that goes with the weights."""
     if uses_native(weights):
         return native.sample_states
@@ -176,7 +176,7 @@ def _trajectory(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Varia
                 goal: Array) -> tuple[Array, Array]:
     """One goal `(5,)` -> params `(5,)` and states `(S, 5)` (S = max(num_samples, 2))."""
     params = _goal_params(config, weights, variant, goal)
-    return params, _states_fn(weights)(params, max(variant.num_samples, 2))
+    return params, states_fn(weights)(params, max(variant.num_samples, 2))
 
 
 def controls_fn(variant: Variant):
@@ -263,7 +263,7 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
         goals = rows[:, :width]
         params_of = functools.partial(_goal_params, config, weights, variant)
         num_states = max(variant.num_samples, 2)
-        states_of = _states_fn(weights)
+        states_of = states_fn(weights)
 
         out: dict[str, Array] = {}
         if variant.jacobians:

@@ -219,6 +219,8 @@ def _trig_attrs(dtype: Any) -> dict[str, np.ndarray]:
 
 
 def _states(jacobian: bool, params: Array, num_samples: int):
+    if num_samples < 2:
+        raise ValueError(f"num_samples must be at least 2, got {num_samples}")
     lead, dtype = params.shape[:-1], params.dtype
     target = _target("spiral", jacobian, dtype)
     *tables, per_gap = _sampling_tables(num_samples)
@@ -235,12 +237,10 @@ def sample_states(params: Array, num_samples: int) -> Array:
 
     Args:
       params: `(..., 5)` float32 or float64.
-      num_samples: static int >= 2.
+      num_samples: static int >= 2 (else ValueError).
     Returns:
       `(..., num_samples, 5)` rows (s, x, y, theta, kappa).
     """
-    if num_samples < 2:
-        raise ValueError(f"num_samples must be at least 2, got {num_samples}")
     return _states(False, params, num_samples)
 
 
@@ -248,7 +248,7 @@ def sample_states(params: Array, num_samples: int) -> Array:
 def _sample_states_jvp(num_samples: int, primals, tangents):
     (params,), (d_params,) = primals, tangents
     states, jac = _states(True, params, num_samples)  # jac (..., S, 4, 5): x, y, theta, kappa
-    u = jnp.asarray(np.linspace(0.0, 1.0, num_samples), params.dtype)
+    u = jnp.asarray(_sampling_tables(num_samples)[4], params.dtype)
     d_s = u * d_params[..., 4:5]  # s = sf * u
     d_rest = jnp.einsum("...src,...c->...sr", jac, d_params)
     return states, jnp.concatenate([d_s[..., None], d_rest], axis=-1)
@@ -262,8 +262,6 @@ def sample_states_and_jacobian(params: Array, num_samples: int) -> tuple[Array, 
     Returns:
       states `(..., S, 5)` and jacobian `(..., S, 4, 5)` (columns k0, k1, k2, k3, arc_length).
     """
-    if num_samples < 2:
-        raise ValueError(f"num_samples must be at least 2, got {num_samples}")
     return _states(True, params, num_samples)
 
 

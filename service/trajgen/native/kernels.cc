@@ -323,11 +323,6 @@ ffi::Error NetJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi
 // k . curvature_samples. jac[t, i, row, col]: rows (x, y, theta, kappa), columns (k0..k3, sf).
 // sin and cos use the same reduction and series as trajgen.core.trig (passed in as attributes).
 
-struct Trig {
-  double half_pi[3];
-  std::vector<double> sin_series, cos_series;  // of (sin r - r) / r^3 and (cos r - 1) / r^2 in r^2
-};
-
 // Series terms per format, as trajgen.core.trig._TERMS (the attributes must have these sizes): fixed
 // at compile time so that the loop over the nodes vectorises.
 template <typename T>
@@ -371,10 +366,13 @@ template <typename T>
 struct SinCosConstants {
   T p0, p1, p2;
   T sin_c[SeriesTerms<T>::kSin], cos_c[SeriesTerms<T>::kCos];
-  explicit SinCosConstants(const Trig& trig)
-      : p0(T(trig.half_pi[0])), p1(T(trig.half_pi[1])), p2(T(trig.half_pi[2])) {
-    for (int i = 0; i < SeriesTerms<T>::kSin; ++i) sin_c[i] = T(trig.sin_series[i]);
-    for (int i = 0; i < SeriesTerms<T>::kCos; ++i) cos_c[i] = T(trig.cos_series[i]);
+  // From the attributes: pi/2 in 3 parts, the series of (sin r - r) / r^3 and of
+  // (cos r - 1) / r^2 in r^2 (SpiralImpl checked their sizes).
+  SinCosConstants(ffi::Span<const double> half_pi, ffi::Span<const double> sin_series,
+                  ffi::Span<const double> cos_series)
+      : p0(T(half_pi[0])), p1(T(half_pi[1])), p2(T(half_pi[2])) {
+    for (int i = 0; i < SeriesTerms<T>::kSin; ++i) sin_c[i] = T(sin_series[i]);
+    for (int i = 0; i < SeriesTerms<T>::kCos; ++i) cos_c[i] = T(cos_series[i]);
   }
 };
 
@@ -467,8 +465,8 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
 }
 
 template <typename T>
-TRAJGEN_INLINE void SpiralRangeBody(const Spiral& s, const Trig& trig, int64_t begin, int64_t end) {
-  const SinCosConstants<T> kc(trig);
+TRAJGEN_INLINE void SpiralRangeBody(const Spiral& s, const SinCosConstants<T>& kc, int64_t begin,
+                                    int64_t end) {
   for (int64_t t0 = begin; t0 < end; t0 += kLanes) {
     const int lanes = static_cast<int>(std::min<int64_t>(kLanes, end - t0));
     if (s.jac != nullptr) {
@@ -479,11 +477,13 @@ TRAJGEN_INLINE void SpiralRangeBody(const Spiral& s, const Trig& trig, int64_t b
   }
 }
 
-TRAJGEN_CLONES void SpiralRangeF32(const Spiral& s, const Trig& trig, int64_t b, int64_t e) {
-  SpiralRangeBody<float>(s, trig, b, e);
+TRAJGEN_CLONES void SpiralRangeF32(const Spiral& s, const SinCosConstants<float>& kc, int64_t b,
+                                   int64_t e) {
+  SpiralRangeBody<float>(s, kc, b, e);
 }
-TRAJGEN_CLONES void SpiralRangeF64(const Spiral& s, const Trig& trig, int64_t b, int64_t e) {
-  SpiralRangeBody<double>(s, trig, b, e);
+TRAJGEN_CLONES void SpiralRangeF64(const Spiral& s, const SinCosConstants<double>& kc, int64_t b,
+                                   int64_t e) {
+  SpiralRangeBody<double>(s, kc, b, e);
 }
 
 template <ffi::DataType DT>
@@ -506,9 +506,7 @@ ffi::Error SpiralImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<
       states->element_count() != n * S * 5 ||
       (jac != nullptr && (*jac)->element_count() != n * S * 20))
     return SizeError("spiral: buffer sizes do not match the attributes");
-  Trig trig{{half_pi[0], half_pi[1], half_pi[2]},
-            std::vector<double>(sin_series.begin(), sin_series.end()),
-            std::vector<double>(cos_series.begin(), cos_series.end())};
+  const SinCosConstants<T> kc(half_pi, sin_series, cos_series);
   Spiral s{params.untyped_data(), heading_nodes.untyped_data(), node_weights.untyped_data(),
            heading_samples.untyped_data(), curvature_samples.untyped_data(),
            u_samples.untyped_data(), states->untyped_data(),
@@ -516,9 +514,9 @@ ffi::Error SpiralImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<
            samples, per_gap};
   Parallel(pool, static_cast<int64_t>(n), 8 * kLanes, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
-      SpiralRangeF32(s, trig, begin, end);
+      SpiralRangeF32(s, kc, begin, end);
     } else {
-      SpiralRangeF64(s, trig, begin, end);
+      SpiralRangeF64(s, kc, begin, end);
     }
   });
   return ffi::Error::Success();

@@ -91,10 +91,13 @@ TARGET_BATCHING = 10.0
 # Timed calls: rounds of the interleaved loop ("fast": every fast call runs once per round), how
 # often the slow ones run in them (solve, dense, jac), 1-goal requests per engine caller, and how
 # many noisy copies of set P there are (one per round).
-# requests: per caller; 100 x 64 callers keeps the batched round above 0.3 s (20 gave ~0.1 s,
-# where one scheduler hiccup moved the ratio by 20 %).
-FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "requests": 100, "pool": 200}
-QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "requests": 5, "pool": 30}
+# Engine: rounds, each a batched round of `requests` per caller (100 x 64 callers lasts ~0.3 s;
+# 20 gave ~0.1 s, where one scheduler hiccup moved the ratio by 20 %) and a max_batch_rows=1
+# round of `single_requests` per caller (about as long).
+FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "requests": 100, "single_requests": 10,
+        "engine_rounds": 7, "pool": 200}
+QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "requests": 5, "single_requests": 2,
+         "engine_rounds": 2, "pool": 30}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -303,8 +306,14 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
     return r
 
 
-def measure_engine(planner, pool: list[np.ndarray], requests_per_caller: int) -> dict:
-    """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1."""
+def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
+    """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1.
+
+    Both engines run on one event loop and take turns: `engine_rounds` rounds, each a batched
+    round (`requests` per caller) and then a max_batch_rows=1 round (`single_requests` per
+    caller, sized to last about as long), so both see the same machine. goals/s is the median
+    round's; latencies are pooled over the rounds.
+    """
     from trajgen.engine.batcher import BatcherConfig
     from trajgen.engine.engine import Engine
     from trajgen.engine.planner import Variant
@@ -312,53 +321,70 @@ def measure_engine(planner, pool: list[np.ndarray], requests_per_caller: int) ->
 
     variant = Variant(num_samples=NUM_SAMPLES)
     goals = np.concatenate(pool)  # every caller takes its own rows
+    configs = {"batched": BatcherConfig(max_batch_rows=ENGINE_MAX_BATCH_ROWS,
+                                        max_delay_s=ENGINE_MAX_DELAY_S),
+               "single": BatcherConfig(max_batch_rows=1, max_delay_s=ENGINE_MAX_DELAY_S)}
+    per_caller = {"batched": reps["requests"], "single": reps["single_requests"]}
 
-    async def run(config: BatcherConfig) -> dict:
-        engine = Engine(planner, config, warmup_variants=(variant,))
-        await engine.start()
-        latencies: list[float] = []
-        errors: list[str] = []
-        batch_rows: list[int] = []
-        compute_ms: list[float] = []
+    async def rounds() -> dict:
+        engines = {name: Engine(planner, config, warmup_variants=(variant,))
+                   for name, config in configs.items()}
+        for engine in engines.values():
+            await engine.start()
+        figures = {name: {"rates": [], "latencies": [], "errors": 0, "batch_rows": [],
+                          "compute_ms": [], "batches": 0, "wall_s": 0.0} for name in engines}
 
-        async def caller(c: int, count: int, record: bool) -> None:
+        async def caller(engine: Engine, c: int, count: int, into: dict | None) -> None:
             for i in range(count):
                 row = goals[(c * count + i) % len(goals)][None]
                 t0 = time.perf_counter()
                 try:
                     _, timing = await engine.generate(row, variant, timeout_s=ENGINE_TIMEOUT_S)
-                except TrajgenError as exc:
-                    errors.append(type(exc).__name__)
+                except TrajgenError:
+                    if into is not None:
+                        into["errors"] += 1
                     continue
-                if record:
-                    latencies.append(time.perf_counter() - t0)
-                    batch_rows.append(timing.batch_rows)
-                    compute_ms.append(timing.compute_ms)
+                if into is not None:
+                    into["latencies"].append(time.perf_counter() - t0)
+                    into["batch_rows"].append(timing.batch_rows)
+                    into["compute_ms"].append(timing.compute_ms)
 
         try:
-            await asyncio.gather(*(caller(c, 2, False) for c in range(CALLERS)))  # warm-up
-            errors.clear()
-            batches_before = engine.batcher.stats().batches
-            t0 = time.perf_counter()
-            await asyncio.gather(*(caller(c, requests_per_caller, True) for c in range(CALLERS)))
-            wall = time.perf_counter() - t0
-            batches = engine.batcher.stats().batches - batches_before
+            for engine in engines.values():  # warm-up, untimed
+                await asyncio.gather(*(caller(engine, c, 2, None) for c in range(CALLERS)))
+            for _ in range(reps["engine_rounds"]):
+                for name, engine in engines.items():
+                    f = figures[name]
+                    batches_before = engine.batcher.stats().batches
+                    done_before = len(f["latencies"])
+                    t0 = time.perf_counter()
+                    await asyncio.gather(*(caller(engine, c, per_caller[name], f)
+                                           for c in range(CALLERS)))
+                    wall = time.perf_counter() - t0
+                    f["rates"].append((len(f["latencies"]) - done_before) / wall)
+                    f["batches"] += engine.batcher.stats().batches - batches_before
+                    f["wall_s"] += wall
         finally:
-            await engine.stop()
-        lat = np.array(latencies)
-        return {"goals_per_s": len(lat) / wall, "wall_s": wall, "requests": len(lat),
-                "errors": len(errors), "p50_ms": float(np.percentile(lat, 50) * 1e3),
-                "p99_ms": float(np.percentile(lat, 99) * 1e3),
-                "mean_batch_rows": float(np.mean(batch_rows)), "batches": batches,
-                # A 1-goal request's compute_ms is its batch's device time: averaged over the
-                # requests it is the row-weighted mean batch time, close to the plain mean here
-                # (batches are all about the same size).
-                "batch_ms": float(np.mean(compute_ms)),
-                "device_busy": batches * float(np.mean(compute_ms)) / 1e3 / wall}
+            for engine in engines.values():
+                await engine.stop()
+        return figures
 
-    batched = BatcherConfig(max_batch_rows=ENGINE_MAX_BATCH_ROWS, max_delay_s=ENGINE_MAX_DELAY_S)
-    single = BatcherConfig(max_batch_rows=1, max_delay_s=ENGINE_MAX_DELAY_S)
-    return {"batched": asyncio.run(run(batched)), "single": asyncio.run(run(single))}
+    out = {}
+    for name, f in asyncio.run(rounds()).items():
+        lat = np.array(f["latencies"])
+        out[name] = {
+            "goals_per_s": float(np.median(f["rates"])), "rates": f["rates"],
+            "wall_s": f["wall_s"], "requests": len(lat), "errors": f["errors"],
+            "p50_ms": float(np.percentile(lat, 50) * 1e3),
+            "p99_ms": float(np.percentile(lat, 99) * 1e3),
+            "mean_batch_rows": float(np.mean(f["batch_rows"])), "batches": f["batches"],
+            # A 1-goal request's compute_ms is its batch's device time: averaged over the
+            # requests it is the row-weighted mean batch time, close to the plain mean here
+            # (batches are all about the same size).
+            "batch_ms": float(np.mean(f["compute_ms"])),
+            "device_busy": f["batches"] * float(np.mean(f["compute_ms"])) / 1e3 / f["wall_s"]}
+    out["round_ratios"] = [b / s for b, s in zip(out["batched"]["rates"], out["single"]["rates"])]
+    return out
 
 
 COLD_START = r"""
@@ -485,8 +511,10 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
                      f"{x['batches']:,} batches, mean {x['mean_batch_rows']:.1f} rows and "
                      f"{x['batch_ms']:.2f} ms device time each; device busy "
                      f"{100 * x['device_busy']:.0f} % of the wall time", "", ""))
+    ratios = e["round_ratios"]
     rows.append(("   throughput ratio batched / max_batch_rows=1",
-                 f"{b['goals_per_s'] / s['goals_per_s']:.1f}x", f">= {TARGET_BATCHING:.0f}x",
+                 f"{b['goals_per_s'] / s['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
+                 f"{max(ratios):.1f}x)", f">= {TARGET_BATCHING:.0f}x",
                  verdict(b["goals_per_s"] / s["goals_per_s"] >= TARGET_BATCHING)))
     rows += [
         ("6. cold start (fresh process): `Planner.load()` + warm-up of every bucket "
@@ -553,7 +581,7 @@ def main(argv: list[str] | None = None) -> int:
     print("in-process measurements ...", flush=True)
     r = measure_in_process(planner, pool, reps)
     print("engine ...", flush=True)
-    e = measure_engine(planner, pool, reps["requests"])
+    e = measure_engine(planner, pool, reps)
     load_end = os.getloadavg()[0]
     elapsed = time.perf_counter() - t_start
 
@@ -610,9 +638,12 @@ docstring gives the method).
   1..{MAX_REFINE_TRY} whose errors are all <= {REFINE_TARGET:g} on the first
   {max(reps['solve'], 10)} noisy copies (refine_steps=k: {', '.join(
       f"{kk}: max {v['error_max']:.1e}" for kk, v in r['refine'].items())}).
-- Engine: {CALLERS} asyncio tasks, each sending {reps['requests']} sequential 1-goal requests
-  (Variant(num_samples={NUM_SAMPLES})), all at once, after an untimed round of 2 each; goals/s
-  over the wall time of the timed round; latency per request as the caller sees it.
+- Engine: {CALLERS} asyncio tasks, each sending sequential 1-goal requests
+  (Variant(num_samples={NUM_SAMPLES})), all at once, after an untimed round of 2 each. Both
+  engines run on one event loop and take turns: {reps['engine_rounds']} rounds, each
+  {reps['requests']} requests per caller batched, then {reps['single_requests']} per caller with
+  max_batch_rows=1; goals/s is the median round's (over the round's wall time); latency per
+  request as the caller sees it, over all rounds.
   BatcherConfig(max_batch_rows={ENGINE_MAX_BATCH_ROWS} or 1, max_delay_s={ENGINE_MAX_DELAY_S}),
   timeout {ENGINE_TIMEOUT_S:g} s; buckets {planner.buckets}.
 - Cold start: a fresh `python -c` process; `Planner.load()` through `warmup([Variant()])` (every

@@ -17,6 +17,7 @@ import pytest
 
 from trajgen.core import spiral
 from trajgen.engine.batcher import (
+    DEADLINE_HEAP_SLACK,
     RETRY_AFTER_MAX_S,
     RETRY_AFTER_MIN_S,
     BatcherConfig,
@@ -482,6 +483,44 @@ def test_deadline_is_raised_promptly_while_the_device_is_busy() -> None:
             goals = goals_of(1)
             assert_result_matches(await batcher.submit(goals, "k"), goals)
         assert not device.ran(late)
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
+def test_deadlines_fire_in_their_own_order_whatever_the_submit_order() -> None:
+    async def scenario() -> None:
+        device = SpiralDevice(sleep_s=1.0)
+        async with running(device, max_delay_s=0.0) as batcher:
+            blocker = asyncio.create_task(batcher.submit(goals_of(1), "k"))
+            await wait_until_running(device)
+            expired: list[float] = []
+            started = time.monotonic()
+
+            async def late(timeout_s: float) -> None:
+                with pytest.raises(DeadlineExceeded):
+                    await batcher.submit(goals_of(1), "k", timeout_s=timeout_s)
+                expired.append(timeout_s)
+                # never before its own deadline (a shared timer armed for another must not fire it)
+                assert time.monotonic() - started >= timeout_s - 0.01
+
+            await asyncio.gather(*(late(t) for t in (0.3, 0.1, 0.2)))
+            assert expired == [0.1, 0.2, 0.3]
+            assert time.monotonic() - started < 0.8  # each at its own deadline, not at the blocker's
+            await blocker
+        assert batcher.stats().expired == 3
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(60)
+def test_finished_requests_do_not_accumulate_in_the_deadline_heap() -> None:
+    async def scenario() -> None:
+        async with running(SpiralDevice(), max_delay_s=0.0) as batcher:
+            for _ in range(400):  # each done long before its 30 s deadline
+                await batcher.submit(goals_of(1), "k", timeout_s=30.0)
+            # bounded by twice the waiters plus a constant, not by the requests served
+            assert len(batcher._deadlines) <= 2 + DEADLINE_HEAP_SLACK + 1
 
     asyncio.run(scenario())
 

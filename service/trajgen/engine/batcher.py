@@ -6,6 +6,7 @@ import asyncio
 import collections
 import dataclasses
 import enum
+import heapq
 import math
 import numbers
 import threading
@@ -34,6 +35,8 @@ UNMEASURED_RETRY_AFTER_S = 0.1
 ROW_TIME_WINDOW = 16
 # How long stop() waits for an exited device thread to finish joining (it only has to return).
 JOIN_TIMEOUT_S = 1.0
+# Entries the deadline heap may hold beyond twice its waiters before it drops finished ones.
+DEADLINE_HEAP_SLACK = 64
 
 
 _IDLE = object()  # Batcher._waiting_on: the device thread waits with nothing queued
@@ -167,7 +170,7 @@ class _Outcome(enum.Enum):
     STOPPED = "stopped"
 
 
-@dataclasses.dataclass(eq=False)
+@dataclasses.dataclass(eq=False, slots=True)
 class _Request:
     """One submit. Fields after `future` change under the batcher's lock only."""
 
@@ -374,6 +377,11 @@ class Batcher:
         self._expired = 0
         self._cancelled = 0
         self._failed_batches = 0
+        # Deadlines of the requests awaited on the event loop (see _watch_deadline).
+        self._deadlines: list[tuple[float, int, _Request]] = []
+        self._waiters = 0
+        self._sweep_timer: asyncio.TimerHandle | None = None
+        self._sweep_at = math.inf
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -430,6 +438,9 @@ class Batcher:
                 by_key.clear()
             self._cond.notify_all()
         _settle_all(settlements)
+        if self._sweep_timer is not None:
+            self._sweep_timer.cancel()
+        self._deadlines.clear()
         if self._exited.is_set():
             self._thread.join(timeout=JOIN_TIMEOUT_S)
         # Otherwise the thread is still inside run_batch; a daemon, it exits when that returns.
@@ -554,12 +565,10 @@ class Batcher:
         self._queued_requests += 1
 
     async def _wait(self, request: _Request) -> Result:
-        """Await the request's future; a timer at its deadline withdraws it (`_expire`), and a
-        caller that gives up withdraws it at once. One timer handle per request: cheaper on the
-        event loop than `asyncio.wait`, which builds a waiter, callbacks and a timer of its own."""
+        """Await the request's future; its deadline withdraws it (`_expire`, from `_sweep`), and
+        a caller that gives up withdraws it at once."""
         future = request.future
-        timer = self._loop.call_later(max(0.0, request.deadline - time.monotonic()),
-                                      self._expire, request)
+        self._watch_deadline(request)
         try:
             return await future
         except asyncio.CancelledError:
@@ -571,7 +580,46 @@ class Batcher:
             future.cancel()
             raise
         finally:
-            timer.cancel()
+            self._waiters -= 1
+
+    # ------------------------------------------------- deadlines (on the event loop, no lock)
+    #
+    # One timer for all waiting requests, armed at the earliest deadline of a heap of
+    # (deadline, seq, request), instead of a timer handle per request: asyncio orders its timers
+    # with a comparison written in Python and keeps cancelled ones in its heap, which cost the
+    # event loop ~10 % of its throughput under many small requests. Entries of requests that
+    # finished stay until the heap holds twice as many entries as waiters, then it is rebuilt
+    # (amortised O(1) per request, memory bounded by the waiters).
+
+    def _watch_deadline(self, request: _Request) -> None:
+        self._waiters += 1
+        deadlines = self._deadlines
+        if len(deadlines) > 2 * self._waiters + DEADLINE_HEAP_SLACK:
+            deadlines[:] = [e for e in deadlines if e[2].outcome is None]
+            heapq.heapify(deadlines)
+        heapq.heappush(deadlines, (request.deadline, request.seq, request))
+        if request.deadline < self._sweep_at:
+            self._arm_sweep(request.deadline)
+
+    def _arm_sweep(self, at: float) -> None:
+        assert self._loop is not None
+        if self._sweep_timer is not None:
+            self._sweep_timer.cancel()
+        self._sweep_at = at
+        self._sweep_timer = self._loop.call_later(max(0.0, at - time.monotonic()), self._sweep)
+
+    def _sweep(self) -> None:
+        """At the earliest deadline: expire every request whose deadline has passed, then arm
+        the timer for the next one still waiting."""
+        self._sweep_timer, self._sweep_at = None, math.inf
+        deadlines = self._deadlines
+        now = time.monotonic()
+        while deadlines and (deadlines[0][0] <= now or deadlines[0][2].outcome is not None):
+            _, _, request = heapq.heappop(deadlines)
+            if request.outcome is None:
+                self._expire(request)
+        if deadlines:
+            self._arm_sweep(deadlines[0][0])
 
     def _expire(self, request: _Request) -> None:
         """On the event loop at the request's deadline: fail it unless it already finished (then
@@ -761,7 +809,8 @@ class Batcher:
             for s in batch.segments
         ]
         settlements: list[_Settlement] = []
-        finished: list[_Request] = []
+        finished: list[_Request] = []  # split requests whose last rows ran here
+        whole: list[tuple[_Request, dict[str, np.ndarray]]] = []  # requests run in one piece
         with self._cond:
             self._running = []
             self._running_rows = 0
@@ -780,14 +829,20 @@ class Batcher:
                     request = segment.request
                     if request.outcome is not None:
                         continue  # cancelled, expired or stopped meanwhile: discard
-                    request.pieces.append(piece)
-                    request.rows_done += segment.stop - segment.start
+                    if segment.stop - segment.start == request.rows:
+                        request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
+                        whole.append((request, piece))
+                        continue
                     if request.queue_s is None:
                         request.queue_s = started - request.submitted_at
                     request.compute_s += compute_s
                     request.batch_rows = max(request.batch_rows, batch.rows)
+                    request.pieces.append(piece)
+                    request.rows_done += segment.stop - segment.start
                     if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
                         finished.append(request)
+        settlements += [(request.future, Result(piece, started - request.submitted_at, compute_s,
+                                                batch.rows), None) for request, piece in whole]
         for request in finished:
             try:
                 settlements.append((request.future, _assemble(request), None))

@@ -117,8 +117,8 @@ class Engine:
 
     async def _compiled(self, variant: Variant, rows: int,
                         timeout_s: float | None) -> float | None:
-        """Wait (up to timeout_s) until variant is compiled for `rows` rows; returns the time
-        left of timeout_s.
+        """Wait (up to timeout_s) until variant, not warm for `rows` rows, is compiled for them;
+        returns the time left of timeout_s.
 
         A cold variant compiles on the compile thread, first the bucket this request runs in
         (requests waiting for the same bucket share it), then its other buckets in the
@@ -127,8 +127,6 @@ class Engine:
         compiled yet still compiles it where it runs.) The compilation goes on when a waiter's
         deadline passes: the variant is warm for the next request.
         """
-        if self.planner.is_warm(variant, rows):
-            return timeout_s
         t0 = time.monotonic()
         key = (variant, self.planner.bucket_of(rows))
         future = self._compiling.get(key)
@@ -165,7 +163,8 @@ class Engine:
                 raise InvalidRequest("a speed profile's kind and its numbers go together",
                                      field="speed_profile")
             rows = widen(as_goal_array(goals, dtype=np.float32), profile)
-            timeout_s = await self._compiled(variant, len(rows), timeout_s)
+            if not self.planner.is_warm(variant, len(rows)):
+                timeout_s = await self._compiled(variant, len(rows), timeout_s)
             result = await self.batcher.submit(rows, variant, timeout_s=timeout_s, priority=priority)
         except TrajgenError as exc:
             self.metrics.requests.labels(type(exc).__name__).inc()
@@ -174,7 +173,7 @@ class Engine:
         self.metrics.goals.inc(len(rows))
         self.metrics.queue_seconds.observe(result.queue_s)
         self.metrics.compute_seconds.observe(result.compute_s)
-        plan = Plan(**{k: result.arrays.get(k) for k in Plan._fields})
+        plan = Plan._make(map(result.arrays.get, Plan._fields))
         return plan, Timing(result.queue_s * 1e3, result.compute_s * 1e3, result.batch_rows)
 
     def _check_ready(self) -> None:

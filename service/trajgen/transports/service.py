@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import os
 import socket
 import stat
@@ -142,6 +143,11 @@ async def run_service(settings: Settings, planner: Planner, *, stop: asyncio.Eve
         # Compile off the loop so probes answer 503 meanwhile; engine.start then finds it compiled.
         await asyncio.to_thread(planner.warmup, list(warmup_variants))
         await engine.start()
+        # Everything loaded so far (JAX, the compiled variants, both servers) lives as long as the
+        # process: out of the collector's sight, a full collection no longer walks ~200k objects
+        # (about 50 ms with the event loop stopped) every so often under load.
+        gc.collect()
+        gc.freeze()
         if health is not None:
             await health.serving(True)
         if on_ready is not None:

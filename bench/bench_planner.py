@@ -539,8 +539,12 @@ def reading(r: dict, e: dict) -> str:
     lines = [
         f"- Of the median {ms(call)} 500-goal call, the network alone takes {ms(net)} "
         f"({100 * net / call:.0f} %) and sampling {NUM_SAMPLES} states alone {ms(states)} "
-        f"({100 * states / call:.0f} %); the rest (endpoint error, flags, padding to "
-        f"{r['bucket']}, copies to numpy) is about {ms(max(call - net - states, 0.0))}. With "
+        f"({100 * states / call:.0f} %); "
+        + (f"the rest (endpoint error, flags, padding to {r['bucket']}, copies to numpy) is "
+           f"about {ms(call - net - states)}. " if call > net + states else
+           "the two timed alone add up to more than the call, as each pays its own dispatch "
+           "and copies. ")
+        + "With "
         f"num_samples=0 the call still samples 2 states for the endpoint error: "
         f"{ms(r['params_only']['median_s'])}.",
         f"- Set P is an easy set for the solver (kappa0 = 0, |theta| <= 0.3 plus noise, no goal "

@@ -54,6 +54,8 @@ def _is_int(value: object) -> bool:
 
 
 def _is_real(value: object) -> bool:
+    if type(value) is float:  # the common case, without the ABC checks below (once per submit)
+        return math.isfinite(value)
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
@@ -229,14 +231,19 @@ def _clamp_retry_after(seconds: float) -> float:
     return min(max(seconds, RETRY_AFTER_MIN_S), RETRY_AFTER_MAX_S)
 
 
-def _check_goals(goals: Any) -> np.ndarray:
+def _check_goals(goals: Any, *, owned: bool = False) -> np.ndarray:
     """Validate and copy the goals of a submit.
 
     Args:
       goals: `(n, w)` float array, n >= 1, w >= 5 (the goal, then any per-row inputs).
+      owned: the caller hands `goals` over: a valid float32 C-contiguous array is taken as it is.
     Returns:
-      `(n, w)` float32, a fresh C-contiguous copy (the caller may reuse its buffer).
+      `(n, w)` float32, a fresh C-contiguous copy (the caller may reuse its buffer) unless owned.
     """
+    if (owned and type(goals) is np.ndarray and goals.dtype == np.float32 and goals.ndim == 2
+            and goals.shape[0] >= 1 and goals.shape[1] >= GOAL_WIDTH
+            and goals.flags.c_contiguous):
+        return goals
     try:
         array = np.asarray(goals)
     except (TypeError, ValueError) as exc:  # ragged nested lists, objects numpy cannot read
@@ -263,6 +270,8 @@ def _check_timeout(timeout_s: Any) -> float:
 
 
 def _check_priority(priority: Any) -> Priority:
+    if type(priority) is Priority:
+        return priority
     try:
         return Priority(priority)
     except ValueError:
@@ -454,6 +463,7 @@ class Batcher:
         *,
         timeout_s: float | None = None,
         priority: Priority = Priority.REALTIME,
+        owned: bool = False,
     ) -> Result:
         """Queue goal rows and wait for their results.
 
@@ -462,6 +472,8 @@ class Batcher:
           key: the compiled variant; rows of different keys never share a batch.
           timeout_s: deadline from now, seconds; default config.default_timeout_s.
           priority: REALTIME rows are dispatched before BULK rows.
+          owned: the caller gives `goals` up (it will not touch the array again), so a float32
+            C-contiguous array is queued without a copy; by default the batcher copies.
         Returns:
           Result whose arrays have leading dimension n, in the order of `goals`.
         Raises:
@@ -470,7 +482,7 @@ class Batcher:
           Overloaded: the queue is full, or the measured backlog cannot finish before the deadline.
           DeadlineExceeded: the deadline passed before the result was ready.
         """
-        rows_array = _check_goals(goals)
+        rows_array = _check_goals(goals, owned=owned)
         rows = rows_array.shape[0]
         if rows > self._config.max_queue_rows:
             raise InvalidRequest(
@@ -507,7 +519,22 @@ class Batcher:
             self._enqueue(request, now)
             if self._wakes_device(request):
                 self._cond.notify()
-        return await self._wait(request)
+        # Its deadline withdraws it (`_expire`, from `_sweep`); a caller that gives up withdraws
+        # it at once. (Awaited here rather than in a helper coroutine: one frame less per request.)
+        future = request.future
+        self._watch_deadline(request)
+        try:
+            return await future
+        except asyncio.CancelledError:
+            with self._cond:
+                if self._retire(request, _Outcome.CANCELLED):
+                    self._cancelled += 1
+            if future.done() and not future.cancelled():
+                future.exception()  # settled just now; mark it retrieved so nothing warns
+            future.cancel()
+            raise
+        finally:
+            self._waiters -= 1
 
     def _wakes_device(self, request: _Request) -> bool:
         """Whether the device thread's wait can end with this request queued. Under the lock.
@@ -561,26 +588,8 @@ class Batcher:
             self._progress_at = now  # the stall clock starts when idle work arrives
         by_key = self._queues[request.priority]
         by_key.setdefault(request.key, collections.deque()).append(request)
-        self._count_queued(request, request.rows)
+        self._count_queued(request.priority, request.key, request.rows)
         self._queued_requests += 1
-
-    async def _wait(self, request: _Request) -> Result:
-        """Await the request's future; its deadline withdraws it (`_expire`, from `_sweep`), and
-        a caller that gives up withdraws it at once."""
-        future = request.future
-        self._watch_deadline(request)
-        try:
-            return await future
-        except asyncio.CancelledError:
-            with self._cond:
-                if self._retire(request, _Outcome.CANCELLED):
-                    self._cancelled += 1
-            if future.done() and not future.cancelled():
-                future.exception()  # settled just now; mark it retrieved so nothing warns
-            future.cancel()
-            raise
-        finally:
-            self._waiters -= 1
 
     # ------------------------------------------------- deadlines (on the event loop, no lock)
     #
@@ -634,16 +643,16 @@ class Batcher:
 
     # ---------------------------------------------------------------- bookkeeping (under the lock)
 
-    def _count_queued(self, request: _Request, rows: int) -> None:
-        """Add `rows` (negative to remove) to the queued-row counters."""
+    def _count_queued(self, priority: Priority, key: Hashable, rows: int) -> None:
+        """Add `rows` (negative to remove) to the queued-row counters of a priority and key."""
         self._queued_rows += rows
-        self._priority_rows[request.priority] += rows
-        left = self._key_rows.get(request.key, 0) + rows
+        self._priority_rows[priority] += rows
+        left = self._key_rows.get(key, 0) + rows
         if left:
-            self._key_rows[request.key] = left
+            self._key_rows[key] = left
         else:
-            self._key_rows.pop(request.key, None)
-            self._key_width.pop(request.key, None)
+            self._key_rows.pop(key, None)
+            self._key_width.pop(key, None)
 
     def _retire(self, request: _Request, outcome: _Outcome) -> bool:
         """Mark the request finished and drop its queued rows; False when it already was."""
@@ -652,7 +661,7 @@ class Batcher:
         request.outcome = outcome
         remaining = request.rows - request.next_row
         if remaining:
-            self._count_queued(request, -remaining)
+            self._count_queued(request.priority, request.key, -remaining)
             self._queued_requests -= 1
         return True
 
@@ -697,6 +706,7 @@ class Batcher:
         offset = 0
         for level in Priority:
             queue = self._queues[level].get(key)
+            taken = 0  # rows of this level, counted out of the queue once
             while queue and budget:
                 request = queue[0]
                 if request.outcome is not None:
@@ -715,13 +725,15 @@ class Batcher:
                 take = min(budget, request.rows - request.next_row)
                 start = request.next_row
                 request.next_row += take
-                self._count_queued(request, -take)
                 segments.append(_Segment(request, start, start + take, offset))
                 offset += take
+                taken += take
                 budget -= take
                 if request.next_row == request.rows:
                     self._queued_requests -= 1
                     queue.popleft()
+            if taken:
+                self._count_queued(level, key, -taken)
             if queue is not None and not queue:
                 del self._queues[level][key]
         return segments, expired

@@ -162,10 +162,11 @@ class Engine:
             if bool(variant.speed_profile) != (profile is not None):
                 raise InvalidRequest("a speed profile's kind and its numbers go together",
                                      field="speed_profile")
-            rows = widen(as_goal_array(goals, dtype=np.float32), profile)
+            rows = widen(as_goal_array(goals, dtype=np.float32), profile)  # a fresh array
             if not self.planner.is_warm(variant, len(rows)):
                 timeout_s = await self._compiled(variant, len(rows), timeout_s)
-            result = await self.batcher.submit(rows, variant, timeout_s=timeout_s, priority=priority)
+            result = await self.batcher.submit(rows, variant, timeout_s=timeout_s,
+                                               priority=priority, owned=True)
         except TrajgenError as exc:
             self.metrics.requests.labels(type(exc).__name__).inc()
             raise

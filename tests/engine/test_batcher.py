@@ -141,6 +141,13 @@ async def wait_until_running(device: SpiralDevice, calls: int = 1) -> None:
         await asyncio.sleep(0.002)
 
 
+async def occupy(batcher: Batcher, device: SpiralDevice, key: Hashable = "k") -> asyncio.Task:
+    """Submit a 1-row request of `key` and return its task once the (slow) device runs it."""
+    blocker = asyncio.create_task(batcher.submit(goals_of(1), key))
+    await wait_until_running(device)
+    return blocker
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _compiled() -> None:
     """Compile every bucket once, so compile time never shows up as device time in a test."""
@@ -306,8 +313,7 @@ def test_realtime_goes_before_bulk_then_oldest_first() -> None:
     async def scenario() -> None:
         device = SpiralDevice(sleep_s=0.1)
         async with running(device, max_delay_s=0.0) as batcher:
-            blocker = asyncio.create_task(batcher.submit(goals_of(1), "blocker"))
-            await wait_until_running(device)
+            blocker = await occupy(batcher, device, "blocker")
             order = [("bulk-1", Priority.BULK), ("bulk-2", Priority.BULK),
                      ("rt-1", Priority.REALTIME), ("rt-2", Priority.REALTIME)]
             tasks = [asyncio.create_task(batcher.submit(goals_of(2), k, priority=p))
@@ -469,8 +475,7 @@ def test_deadline_is_raised_promptly_while_the_device_is_busy() -> None:
     async def scenario() -> None:
         device = SpiralDevice(sleep_s=0.5)
         async with running(device, max_delay_s=0.0) as batcher:
-            blocker = asyncio.create_task(batcher.submit(goals_of(1), "k"))
-            await wait_until_running(device)
+            blocker = await occupy(batcher, device)
             # Nothing has been measured yet, so the request is admitted and then times out.
             late = goals_of(2)
             started = time.monotonic()
@@ -492,8 +497,7 @@ def test_deadlines_fire_in_their_own_order_whatever_the_submit_order() -> None:
     async def scenario() -> None:
         device = SpiralDevice(sleep_s=1.0)
         async with running(device, max_delay_s=0.0) as batcher:
-            blocker = asyncio.create_task(batcher.submit(goals_of(1), "k"))
-            await wait_until_running(device)
+            blocker = await occupy(batcher, device)
             expired: list[float] = []
             started = time.monotonic()
 
@@ -530,8 +534,7 @@ def test_device_skips_rows_that_expired_in_the_queue() -> None:
     async def scenario() -> None:
         device = SpiralDevice(sleep_s=0.2)
         async with running(device, max_delay_s=0.0) as batcher:
-            blocker = asyncio.create_task(batcher.submit(goals_of(1), "k"))
-            await wait_until_running(device)
+            blocker = await occupy(batcher, device)
             victim_goals = goals_of(3)
             victim = asyncio.create_task(batcher.submit(victim_goals, "k", timeout_s=0.1))
             await asyncio.sleep(0)  # let it queue

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import gc
 import json
 
 import httpx
@@ -268,6 +269,7 @@ def test_overload_is_429_with_retry_after_never_500(strict):
 
 def test_readiness_is_503_until_warm_up_completes(planner):
     # A variant the planner has not compiled: warm-up takes a while, readiness says 503 meanwhile.
+    gc.unfreeze()  # (an earlier service in this process froze it)
     running = ServiceThread(make_settings(), planner, grpc=False,
                             warmup_variants=(Variant(num_samples=9),)).start()
     try:
@@ -276,6 +278,8 @@ def test_readiness_is_503_until_warm_up_completes(planner):
         _assert_problem(_post(running.url + "/v1/trajectories:generate",
                                    json=_body(num_samples=8)), 503)
         running.wait_ready()
+        # once warm, what was loaded is out of the collector's sight (no 50 ms full collections)
+        assert gc.get_freeze_count() > 0
         assert _post(running.url + "/v1/trajectories:generate",
                           json=_body(num_samples=9)).status_code == 200
     finally:

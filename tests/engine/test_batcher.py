@@ -523,8 +523,10 @@ def test_finished_requests_do_not_accumulate_in_the_deadline_heap() -> None:
         async with running(SpiralDevice(), max_delay_s=0.0) as batcher:
             for _ in range(400):  # each done long before its 30 s deadline
                 await batcher.submit(goals_of(1), "k", timeout_s=30.0)
-            # bounded by twice the waiters plus a constant, not by the requests served
+            # bounded by twice the waiters plus a constant, not by the requests served, and none
+            # of the served requests (nor their results) is held
             assert len(batcher._deadlines) <= 2 + DEADLINE_HEAP_SLACK + 1
+            assert all(entry[2] is None for entry in batcher._deadlines)
 
     asyncio.run(scenario())
 

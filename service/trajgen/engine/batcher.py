@@ -387,7 +387,7 @@ class Batcher:
         self._cancelled = 0
         self._failed_batches = 0
         # Deadlines of the requests awaited on the event loop (see _watch_deadline).
-        self._deadlines: list[tuple[float, int, _Request]] = []
+        self._deadlines: list[list[Any]] = []  # [deadline, seq, request or None]
         self._waiters = 0
         self._sweep_timer: asyncio.TimerHandle | None = None
         self._sweep_at = math.inf
@@ -522,7 +522,7 @@ class Batcher:
         # Its deadline withdraws it (`_expire`, from `_sweep`); a caller that gives up withdraws
         # it at once. (Awaited here rather than in a helper coroutine: one frame less per request.)
         future = request.future
-        self._watch_deadline(request)
+        watch = self._watch_deadline(request)
         try:
             return await future
         except asyncio.CancelledError:
@@ -535,6 +535,7 @@ class Batcher:
             raise
         finally:
             self._waiters -= 1
+            watch[2] = None  # the heap no longer holds the request, nor its result
 
     def _wakes_device(self, request: _Request) -> bool:
         """Whether the device thread's wait can end with this request queued. Under the lock.
@@ -594,21 +595,25 @@ class Batcher:
     # ------------------------------------------------- deadlines (on the event loop, no lock)
     #
     # One timer for all waiting requests, armed at the earliest deadline of a heap of
-    # (deadline, seq, request), instead of a timer handle per request: asyncio orders its timers
-    # with a comparison written in Python and keeps cancelled ones in its heap, which cost the
-    # event loop ~10 % of its throughput under many small requests. Entries of requests that
-    # finished stay until the heap holds twice as many entries as waiters, then it is rebuilt
-    # (amortised O(1) per request, memory bounded by the waiters).
+    # [deadline, seq, request] entries, instead of a timer handle per request: asyncio orders its
+    # timers with a comparison written in Python and keeps cancelled ones in its heap, which cost
+    # the event loop ~10 % of its throughput under many small requests (lists compare in C, and
+    # seq is unique, so the request is never compared). A waiter that returns empties its entry's
+    # request slot; empty entries stay until the heap holds twice as many entries as waiters,
+    # then it is rebuilt (amortised O(1) per request; only waiting requests are held).
 
-    def _watch_deadline(self, request: _Request) -> None:
+    def _watch_deadline(self, request: _Request) -> list[Any]:
+        """Add the request's deadline; returns its heap entry."""
         self._waiters += 1
         deadlines = self._deadlines
         if len(deadlines) > 2 * self._waiters + DEADLINE_HEAP_SLACK:
-            deadlines[:] = [e for e in deadlines if e[2].outcome is None]
+            deadlines[:] = [e for e in deadlines if e[2] is not None]
             heapq.heapify(deadlines)
-        heapq.heappush(deadlines, (request.deadline, request.seq, request))
+        entry = [request.deadline, request.seq, request]
+        heapq.heappush(deadlines, entry)
         if request.deadline < self._sweep_at:
             self._arm_sweep(request.deadline)
+        return entry
 
     def _arm_sweep(self, at: float) -> None:
         assert self._loop is not None
@@ -623,9 +628,9 @@ class Batcher:
         self._sweep_timer, self._sweep_at = None, math.inf
         deadlines = self._deadlines
         now = time.monotonic()
-        while deadlines and (deadlines[0][0] <= now or deadlines[0][2].outcome is not None):
+        while deadlines and (deadlines[0][0] <= now or deadlines[0][2] is None):
             _, _, request = heapq.heappop(deadlines)
-            if request.outcome is None:
+            if request is not None:
                 self._expire(request)
         if deadlines:
             self._arm_sweep(deadlines[0][0])

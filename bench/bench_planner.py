@@ -390,8 +390,9 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
 COLD_START = r"""
 import json, resource, time
 t0 = time.perf_counter()
-from trajgen.engine.planner import Planner, Variant
+from trajgen.engine.planner import Planner, Variant, set_cpu_async_dispatch
 import numpy as np
+set_cpu_async_dispatch()
 t1 = time.perf_counter()
 planner = Planner.load()
 t2 = time.perf_counter()
@@ -576,8 +577,9 @@ def main(argv: list[str] | None = None) -> int:
     revision = source_revision()  # before the runs: the code that is imported and timed
     load = os.getloadavg()[0]
     t_start = time.perf_counter()
-    from trajgen.engine.planner import Planner
+    from trajgen.engine.planner import Planner, set_cpu_async_dispatch
 
+    set_cpu_async_dispatch()  # as `trajgen serve` runs (before JAX starts its backend)
     print("cold start in a subprocess ...", flush=True)
     cold = measure_cold_start()
     pool = noisy_set_p(reps["pool"])
@@ -600,6 +602,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{len(misses)} MISS" + (": " + "; ".join(misses) if misses else ""))
 
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    import jax
+
+    jax_async = jax.config.read("jax_cpu_enable_async_dispatch")
     busy = load > (info["cpu_count"] or 1) or load_end > (info["cpu_count"] or 1)
     section = f"""{SECTION}
 
@@ -629,6 +634,9 @@ docstring gives the method).
   noisy copy (the solver, the Jacobians and the dense form in every few rounds), so all of them
   see the same load. Figures are the median call ("Hz" = calls per second = 1 / median; each
   call plans all 500 goals); the best call is in brackets. Ratios use medians.
+- JAX's asynchronous CPU dispatch is {"on" if jax_async else "off"} in this process and the cold-start one
+  (`set_cpu_async_dispatch()`, as `trajgen serve` runs by default): a call runs on the calling
+  thread.
 - Kernels: the planner runs {KERNELS_NATIVE if planner.native else "the pure-JAX functions"};
   `kernels="jax"` rows run the same planner on the pure-JAX functions (`irbfn.apply_sparse`,
   `spiral.sample_states`), interleaved with the rest.

@@ -37,7 +37,7 @@ sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
 import bench_solver  # noqa: E402  (machine description, source revision, doc writing)
 
 from trajgen.engine.engine import Engine
-from trajgen.engine.planner import Planner, Variant
+from trajgen.engine.planner import Planner, Variant, set_cpu_async_dispatch
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2 as pb
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2_grpc as pb_grpc
 
@@ -193,6 +193,7 @@ def main() -> None:
                         help="concurrent callers (default 1 16 64)")
     parser.add_argument("--no-doc", action="store_true", help="do not touch docs/benchmarks.md")
     args = parser.parse_args()
+    set_cpu_async_dispatch()  # the in-process baseline runs as the server does
     started = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     t_start = time.perf_counter()
     server = subprocess.Popen([sys.executable, "-m", "trajgen", "serve", "--host", "127.0.0.1",

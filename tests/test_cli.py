@@ -62,6 +62,33 @@ def test_serve_takes_the_kernels_from_flag_or_environment(monkeypatch):
         build_parser().parse_args(["serve", "--kernels", "fast"])
 
 
+def test_serve_takes_the_cpu_dispatch_mode_from_flag_or_environment(monkeypatch):
+    from trajgen.cli import _serve_overrides, build_parser
+    from trajgen.config import Settings
+
+    parse = build_parser().parse_args
+    assert Settings(**_serve_overrides(parse(["serve"]))).cpu_async_dispatch is False
+    assert Settings(**_serve_overrides(parse(["serve", "--cpu-async-dispatch"]))).cpu_async_dispatch
+    monkeypatch.setenv("TRAJGEN_CPU_ASYNC_DISPATCH", "true")
+    assert Settings(**_serve_overrides(parse(["serve"]))).cpu_async_dispatch is True
+    assert Settings(**_serve_overrides(parse(["serve", "--no-cpu-async-dispatch"]))
+                    ).cpu_async_dispatch is False
+
+
+def test_the_cpu_dispatch_mode_takes_effect_only_before_jax_starts():
+    # In a fresh process: set before the backend starts, it holds; once the backend runs, a
+    # request for the other mode changes nothing and says so.
+    code = ("import jax\n"
+            "from trajgen.engine.planner import Planner, set_cpu_async_dispatch as mode\n"
+            "before = mode(False)\n"
+            "Planner.load(buckets=(1,))\n"
+            "print(before, jax.config.read('jax_cpu_enable_async_dispatch'), mode(True), "
+            "mode(False))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120).stdout.split()
+    assert out == ["True", "False", "False", "True"]
+
+
 def test_solve_writes_the_documented_columns(tmp_path, capsys):
     goals = tmp_path / "goals.csv"
     goals.write_text("x,y,theta,kappa0,kappa_f\n5,1,0.2,0,0\n3,-2,-0.5,0.3,0.1\n"

@@ -149,7 +149,8 @@ def _serve_overrides(args: argparse.Namespace) -> dict:
     """Settings from the flags that were given (the rest come from TRAJGEN_* or defaults)."""
     out: dict = {}
     for flag, key in (("host", "host"), ("model", "model"), ("drain_grace_s", "drain_grace_s"),
-                      ("compile_cache_dir", "compile_cache_dir"), ("kernels", "kernels")):
+                      ("compile_cache_dir", "compile_cache_dir"), ("kernels", "kernels"),
+                      ("cpu_async_dispatch", "cpu_async_dispatch")):
         if getattr(args, flag) is not None:
             out[key] = getattr(args, flag)
     groups = {"http": {"port": args.http_port, "cors_origins": args.cors_origin},
@@ -171,13 +172,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from trajgen.config import Settings
-    from trajgen.engine.planner import Planner
+    from trajgen.engine.planner import Planner, set_cpu_async_dispatch
     from trajgen.transports.service import Ports, run_service
 
     try:
         settings = Settings(**_serve_overrides(args))
     except ValidationError as exc:
         raise InvalidRequest(f"bad settings: {exc}") from None
+    set_cpu_async_dispatch(settings.cpu_async_dispatch)  # before JAX starts its backend
     try:
         planner = Planner.load(settings.model, kernels=settings.kernels)
     except ValueError as exc:  # kernels="native" where they are unavailable
@@ -288,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kernels", choices=KERNEL_CHOICES,
                    help="planner implementation: the native CPU kernels, pure JAX, or auto "
                         "(native where built and on the CPU; the default)")
+    p.add_argument("--cpu-async-dispatch", action=argparse.BooleanOptionalAction, default=None,
+                   help="JAX's asynchronous dispatch on the CPU backend (default off: a planner "
+                        "call runs on the thread that makes it)")
     p.add_argument("--cors-origin", action="append", metavar="ORIGIN",
                    help="allow this origin (repeatable; default: CORS off)")
     p.set_defaults(run=_cmd_serve)

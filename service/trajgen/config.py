@@ -64,6 +64,9 @@ class Settings(BaseSettings):
     kernels: Literal[limits.KERNEL_CHOICES] = Field(  # type: ignore[valid-type]
         limits.DEFAULT_KERNELS, description="planner implementation: auto, native or jax "
                                             "(limits.KERNEL_CHOICES)")
+    cpu_async_dispatch: bool = Field(
+        limits.DEFAULT_CPU_ASYNC_DISPATCH,
+        description="JAX's asynchronous dispatch on the CPU backend (limits.py says why off)")
     http: HttpSettings = Field(default_factory=HttpSettings)
     grpc: GrpcSettings = Field(default_factory=GrpcSettings)
     batcher: BatcherSettings = Field(default_factory=BatcherSettings)

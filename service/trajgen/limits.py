@@ -54,6 +54,10 @@ BUCKET_SIZES: tuple[int, ...] = (1, 8, 64, 512, 4096)
 # start-up; "jax" = pure JAX (the reference functions, any backend).
 KERNEL_CHOICES: tuple[str, ...] = ("auto", "native", "jax")
 DEFAULT_KERNELS = "auto"
+# JAX's asynchronous dispatch on the CPU backend (jax_cpu_enable_async_dispatch). Off: a planner
+# call runs on the thread that makes it. The planner waits for every result anyway, and a handoff
+# to JAX's worker thread and back cost about 0.1 ms a call here (docs/benchmarks.md).
+DEFAULT_CPU_ASYNC_DISPATCH = False
 # Compiled planner variants kept at once (each holds one executable per bucket); the least
 # recently used one beyond this is dropped and compiles again on its next use.
 MAX_COMPILED_VARIANTS = 32

@@ -14,6 +14,7 @@ from trajgen.core import spiral
 from trajgen.engine.planner import Planner, Variant
 from trajgen.model import irbfn
 from trajgen.model.artifact import bundled_model_dir, load_model
+from trajgen.model.predict import net_layout, predict_params
 
 
 def test_the_kernels_are_built_and_load():
@@ -147,6 +148,63 @@ def test_network_refuses_derivatives_with_respect_to_its_weights(model):
     with pytest.raises(NotImplementedError, match="inputs of the network"):
         jax.grad(lambda b: native.region_outputs(xn, regions, jnp.ones((2, 8)),
                                                  tables._replace(bias=b)).sum())(tables.bias)
+
+
+def _goal_rows(config: irbfn.IRBFNConfig, count: int, seed: int) -> np.ndarray:
+    """`(count, 5)` goals whose inputs reach 30 % beyond the domain (past the region grid), with
+    kappa_f in [-0.5, 0.5]."""
+    rng = np.random.default_rng(seed)
+    low, high = np.array(config.domain_low), np.array(config.domain_high)
+    inputs = rng.uniform(low - 0.3 * (high - low), high + 0.3 * (high - low), (count, len(low)))
+    return np.concatenate([inputs, rng.uniform(-0.5, 0.5, (count, 1))], axis=1)
+
+
+def test_goal_params_kernel_equals_the_jax_network_and_columns_in_float64(model):
+    # One kernel call from goals to params (neighbours, indicators, pairs, sums, columns) against
+    # predict_params on the pure-JAX network, also where the sigmoids' tails underflow.
+    config, params = model
+    goals = _goal_rows(config, 3000, seed=4)
+    with jax.enable_x64(True):
+        weights = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
+        tables = native.net_tables(weights)
+        want = predict_params(config, weights, jnp.asarray(goals))
+        got = native.goal_params(jnp.asarray(goals), tables, net_layout(config))
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-9)
+        # Its derivatives (and the values returned with them) are the JAX composition's.
+        jac = jax.vmap(jax.jacfwd(lambda g: predict_params(config, tables, g[None])[0]))
+        ref = jax.vmap(jax.jacfwd(lambda g: predict_params(config, weights, g[None])[0]))
+        np.testing.assert_allclose(jac(jnp.asarray(goals[:64])), ref(jnp.asarray(goals[:64])),
+                                   rtol=1e-9, atol=1e-8)
+
+
+def test_goal_params_kernel_in_float32_rounds_no_worse_than_the_jax_form(model):
+    config, params = model
+    goals = _goal_rows(config, 2000, seed=5)
+    with jax.enable_x64(True):
+        weights64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
+        exact = np.asarray(predict_params(config, weights64, jnp.asarray(goals)))
+    weights32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
+    goals32 = jnp.asarray(goals, jnp.float32)
+    jax_error = np.abs(np.asarray(predict_params(config, weights32, goals32)) - exact)
+    # vmapped one goal at a time, as the planner calls it
+    one_by_one = jax.jit(jax.vmap(lambda g: predict_params(
+        config, native.net_tables(weights32), g[None])[0]))
+    native_error = np.abs(np.asarray(one_by_one(goals32)) - exact)
+    assert native_error.max() <= 2 * jax_error.max()
+    assert np.median(native_error) <= 2 * np.median(jax_error)
+
+
+def test_goal_params_kernel_rejects_layouts_that_do_not_fit(model):
+    config, params = model
+    tables = native.net_tables(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params))
+    goals = jnp.zeros((2, 5), jnp.float32)
+    layout = net_layout(config)
+    for bad, message in ((layout._replace(input_columns=(0, 1, 2, 7)), "input column"),
+                         (layout._replace(param_sources=(-1, 0, 1, -9, 2)), "source is out"),
+                         (layout._replace(zeta=(15.0, 15.0)), "attributes do not match"),
+                         (layout._replace(num_cells=(11, 10, 9)), "buffer sizes do not match")):
+        with pytest.raises(Exception, match=message):
+            jax.block_until_ready(native.goal_params(goals, tables, bad))
 
 
 GOALS = np.array([

@@ -22,12 +22,13 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def main(argv: list[str]) -> None:
-    from trajgen.engine.planner import Planner
+    from trajgen.engine.planner import Planner, set_cpu_async_dispatch
     from trajgen.transports.service import run_service
 
     from tests.transports.harness import TEST_BUCKETS, TEST_VARIANT, make_settings
 
     settings = make_settings(**json.loads(argv[0] if argv else "{}"))
+    set_cpu_async_dispatch(settings.cpu_async_dispatch)  # as `trajgen serve` does
     planner = Planner.load(buckets=TEST_BUCKETS)
 
     async def serve() -> None:

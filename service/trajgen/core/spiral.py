@@ -311,7 +311,9 @@ def max_abs_curvature(params: Array) -> Array:
     Returns:
       `()` in 1/m.
     """
-    alpha = _knots(params) @ jnp.asarray(CURVATURE_BASIS, dtype=params.dtype)
+    # Written as scalar products and Horner's rule, not matrix products: vmapped, those become
+    # XLA:CPU batched dots of (4, 4) and (5, 4) matrices, slower than the whole rest of the check.
+    alpha = [sum(params[i] * float(CURVATURE_BASIS[i, j]) for i in range(4)) for j in range(4)]
     # kappa'(u) = alpha1 + 2 alpha2 u + 3 alpha3 u^2; its real roots in [0, 1] are the candidates.
     qa, qb, qc = 3 * alpha[3], 2 * alpha[2], alpha[1]
     disc = qb**2 - 4 * qa * qc
@@ -331,7 +333,7 @@ def max_abs_curvature(params: Array) -> Array:
         jnp.ones_like(qa),
     ])
     cands = jnp.clip(cands, 0.0, 1.0)
-    return jnp.max(jnp.abs(_powers(cands, 3) @ alpha))
+    return jnp.max(jnp.abs(alpha[0] + cands * (alpha[1] + cands * (alpha[2] + cands * alpha[3]))))
 
 
 def is_resolved(params: Array, *, panels: int = ENDPOINT_PANELS) -> Array:

@@ -28,6 +28,7 @@ from trajgen.engine.controls import SpeedProfile, columns_for, kind_of, widen
 from trajgen.errors import InvalidRequest
 from trajgen.limits import (
     BUCKET_SIZES,
+    DEFAULT_CPU_ASYNC_DISPATCH,
     DEFAULT_KERNELS,
     DEFAULT_NUM_SAMPLES,
     DEFAULT_VEHICLE,
@@ -354,6 +355,26 @@ def bucket_for(rows: int, buckets: tuple[int, ...] = BUCKET_SIZES) -> int:
         if rows <= size:
             return size
     raise ValueError(f"{rows} rows exceed the largest bucket {buckets[-1]}")
+
+
+def set_cpu_async_dispatch(enabled: bool = DEFAULT_CPU_ASYNC_DISPATCH) -> bool:
+    """Turn JAX's asynchronous dispatch on the CPU backend on or off, for the whole process.
+
+    JAX reads the option once, when its CPU backend starts: call this before the first JAX
+    array or computation (`trajgen serve` does, from `Settings.cpu_async_dispatch`). Off, a
+    planner call runs on the calling thread instead of being handed to JAX's worker thread
+    and waited for; `run_bucket` waits for its results in any case.
+
+    Returns:
+      Whether the option is in effect: False when the backend had already started with the
+      other value (the call then changes nothing).
+    """
+    from jax._src import xla_bridge  # backends_are_initialized has no public name
+
+    if xla_bridge.backends_are_initialized():
+        return bool(jax.config.read("jax_cpu_enable_async_dispatch")) == enabled
+    jax.config.update("jax_cpu_enable_async_dispatch", enabled)
+    return True
 
 
 class Planner:

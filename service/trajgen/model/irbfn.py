@@ -652,21 +652,23 @@ def neighbour_regions(config: IRBFNConfig, x: Array) -> tuple[Array, Array]:
       regions `(n, P)` int32 and gamma `(n, P)`.
     """
     x2 = jnp.asarray(x)
-    n, p = x2.shape[0], config.num_neighbours
+    n = x2.shape[0]
     offsets = _neighbour_offsets(config)  # (P, d)
     strides = _region_strides(config)
-    regions = jnp.zeros((n, p), jnp.int32)
-    gamma = jnp.ones((n, p), x2.dtype)
+    regions = jnp.zeros((n, config.num_neighbours), jnp.int32)
+    gamma = jnp.ones((n, config.num_neighbours), x2.dtype)
     for j, dim in enumerate(config.split_dims):
         m, cells = config.neighbours[j], config.num_cells[j]
         t = (x2[:, dim] - config.region_low[j]) / config.region_size[j]  # position in cells
         # First of the m cells whose centres (i + 1/2) are nearest to t, kept inside the grid; the
         # clip happens in floating point so huge or non-finite inputs cannot overflow the cast.
         first = jnp.clip(jnp.floor(t + 0.5 - m / 2), 0, cells - m).astype(jnp.int32)
-        cell = first[:, None] + offsets[None, :, j]  # (n, P)
+        cell = first[:, None] + jnp.arange(m, dtype=jnp.int32)  # (n, m)
         lows, highs = (jnp.asarray(b, x2.dtype) for b in _cell_bounds(config, j))
-        gamma = gamma * _interval_weight(x2[:, dim, None], lows[cell], highs[cell], config.zeta[j])
-        regions = regions + cell * int(strides[j])
+        # The m cells' factors once per row, then spread over the P pairs (m of the P distinct).
+        weight = _interval_weight(x2[:, dim, None], lows[cell], highs[cell], config.zeta[j])
+        gamma = gamma * weight[:, offsets[:, j]]
+        regions = regions + cell[:, offsets[:, j]] * int(strides[j])
     return regions, gamma
 
 

@@ -7,11 +7,18 @@ into `_kernels*.so` and registered here with `jax.ffi`. The pure-JAX functions s
 `irbfn.apply_sparse` and `spiral.sample_states`; tests/native checks that these agree with them,
 values and Jacobians, in float32 and float64.
 
-Both functions are jittable and vmappable. Their Jacobians come from the kernels (a second handler
-that also returns d outputs / d inputs), wrapped in `jax.custom_jvp`, so `jax.jvp`, `jax.jacfwd`,
-`jax.vjp` and `jax.grad` with respect to the inputs work. The tables (the network's weights, the
-quadrature nodes) are constants here: differentiating with respect to them raises, and training
-uses `irbfn.apply_sparse`.
+The network has two forms. `region_outputs` is the per-region head of each (row, neighbour) pair,
+with JAX choosing the neighbours and summing around it; `goal_params` is the whole of it, from
+goal rows to trajectory parameters, in one call (on the CPU every XLA operation around a kernel is
+a separate step, and each cost about as much as the kernel's own work for 500 rows).
+
+The functions are jittable and vmappable. The Jacobians of `region_outputs` and `sample_states`
+come from the kernels (a second handler that also returns d outputs / d inputs), wrapped in
+`jax.custom_jvp`, so `jax.jvp`, `jax.jacfwd`, `jax.vjp` and `jax.grad` with respect to the inputs
+work; `goal_params` computes values only (`trajgen.model.predict.native_params` differentiates
+it through `region_outputs`). The tables (the network's weights, the quadrature nodes) are
+constants here: differentiating with respect to them raises, and training uses
+`irbfn.apply_sparse`.
 
 `available()` says whether the library was built and loaded; without it (no C++ compiler when the
 package was installed, or a backend other than the CPU) the planner uses the pure-JAX functions.
@@ -40,12 +47,14 @@ _TARGETS = {
     ("irbfn", False, np.dtype(np.float64)): "TrajgenIrbfnF64",
     ("irbfn", True, np.dtype(np.float32)): "TrajgenIrbfnJacF32",
     ("irbfn", True, np.dtype(np.float64)): "TrajgenIrbfnJacF64",
+    ("goal_params", False, np.dtype(np.float32)): "TrajgenGoalParamsF32",
+    ("goal_params", False, np.dtype(np.float64)): "TrajgenGoalParamsF64",
     ("spiral", False, np.dtype(np.float32)): "TrajgenSpiralF32",
     ("spiral", False, np.dtype(np.float64)): "TrajgenSpiralF64",
     ("spiral", True, np.dtype(np.float32)): "TrajgenSpiralJacF32",
     ("spiral", True, np.dtype(np.float64)): "TrajgenSpiralJacF64",
 }
-_ABI = 2  # kernels.cc's trajgen_native_abi()
+_ABI = 3  # kernels.cc's trajgen_native_abi()
 
 
 def library_path() -> Path | None:
@@ -129,12 +138,21 @@ class NetTables(NamedTuple):
     bias: Array
 
 
+# The kernel sums centres in blocks of this many SIMD lanes (kernels.cc, kNetLanes): `net_tables`
+# pads each region's centres to a multiple of it with centres of weight 0, which add exactly 0.
+CENTRE_BLOCK = 16
+
+
 def net_tables(params: dict[str, Any]) -> NetTables:
-    """`NetTables` from an IRBFN params dict with per-region heads (`irbfn.param_shapes`)."""
+    """`NetTables` from an IRBFN params dict with per-region heads (`irbfn.param_shapes`), the
+    centres padded to a multiple of `CENTRE_BLOCK` (centre 0, inverse width 0, weight 0)."""
+    k = np.shape(params["centres"][0])[-1]
+    pad = [(0, 0), (0, 0), (0, -k % CENTRE_BLOCK)]
     return NetTables(
-        centres=jnp.stack([jnp.asarray(c) for c in params["centres"]], axis=1),
-        inv_widths=jnp.stack([jnp.exp(-jnp.asarray(w)) for w in params["log_widths"]], axis=1),
-        weights=jnp.moveaxis(jnp.asarray(params["weights"]), -1, 1),
+        centres=jnp.pad(jnp.stack([jnp.asarray(c) for c in params["centres"]], axis=1), pad),
+        inv_widths=jnp.pad(jnp.stack([jnp.exp(-jnp.asarray(w)) for w in params["log_widths"]],
+                                     axis=1), pad),
+        weights=jnp.pad(jnp.moveaxis(jnp.asarray(params["weights"]), -1, 1), pad),
         bias=jnp.asarray(params["bias"]),
     )
 
@@ -193,6 +211,57 @@ def _region_outputs_jvp(primals, tangents):
     if isinstance(d_xn, SymbolicZero):
         return out, jnp.zeros_like(out)
     return out, jnp.einsum("npod,nd->npo", jac, d_xn)
+
+
+class NetLayout(NamedTuple):
+    """Where a sparse IRBFN's inputs come from and its outputs go, its region grid and its
+    normalisation (hashable: a static argument).
+
+    `input_columns[d]`: the goal column of network input d. `param_sources[q]`: parameter column
+    q is network output `param_sources[q]` when that is >= 0, else goal column
+    `-1 - param_sources[q]`. Per split dim j (input `split_dims[j]`): `num_cells`, `neighbours`
+    (m nearest cells taken), `region_low`, `region_size` and `zeta` as in `irbfn.IRBFNConfig`;
+    per input the `input_mean` / `input_scale`, per output the `output_mean` / `output_scale`.
+    """
+
+    input_columns: tuple[int, ...]
+    param_sources: tuple[int, ...]
+    split_dims: tuple[int, ...]
+    num_cells: tuple[int, ...]
+    neighbours: tuple[int, ...]
+    region_low: tuple[float, ...]
+    region_size: tuple[float, ...]
+    zeta: tuple[float, ...]
+    input_mean: tuple[float, ...]
+    input_scale: tuple[float, ...]
+    output_mean: tuple[float, ...]
+    output_scale: tuple[float, ...]
+
+
+_INT_LAYOUT_FIELDS = ("input_columns", "param_sources", "split_dims", "num_cells", "neighbours")
+
+
+def goal_params(goals: Array, tables: NetTables, layout: NetLayout) -> Array:
+    """Trajectory parameters from goal rows in one kernel call: the sparse IRBFN (what
+    `irbfn.apply_sparse_with` computes with `region_outputs`, the neighbour regions, indicators
+    and sums included) and the parameter columns (`layout.param_sources`). Values only:
+    `trajgen.model.predict` gives it the derivatives of the same composition in JAX.
+
+    Args:
+      goals: `(n, G)` rows, float32 or float64.
+      tables: `NetTables` (cast to goals' dtype).
+      layout: `NetLayout`.
+    Returns:
+      `(n, len(layout.param_sources))` in goals' dtype.
+    """
+    target = _target("goal_params", False, goals.dtype)
+    tables = NetTables(*(jnp.asarray(t, goals.dtype) for t in tables))
+    attrs = {name: np.asarray(value, np.int64 if name in _INT_LAYOUT_FIELDS else np.float64)
+             for name, value in layout._asdict().items()}
+    result = jax.ShapeDtypeStruct((*goals.shape[:-1], len(layout.param_sources)), goals.dtype)
+    return _call(target, [result], goals, *tables, goal_width=np.int64(goals.shape[-1]),
+                 centres_per_region=np.int64(tables.centres.shape[-1]),
+                 skip_below=np.float64(skip_below(goals.dtype)), **attrs)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -265,5 +334,5 @@ def sample_states_and_jacobian(params: Array, num_samples: int) -> tuple[Array, 
     return _states(True, params, num_samples)
 
 
-__all__ = ["NetTables", "available", "library_path", "net_tables", "region_outputs",
-           "sample_states", "sample_states_and_jacobian", "unavailable_reason"]
+__all__ = ["NetLayout", "NetTables", "available", "goal_params", "library_path", "net_tables",
+           "region_outputs", "sample_states", "sample_states_and_jacobian", "unavailable_reason"]

@@ -2,7 +2,8 @@
 //
 // XLA:CPU lowers the two hot parts of the serving path poorly: the sparse IRBFN gathers every
 // neighbour region's tables into new arrays before it uses them, and the sampled states need a
-// cumulative sum, which becomes a reduce-window, over a short axis. Both are simple loops here.
+// cumulative sum, which becomes a reduce-window, over a short axis. Both are simple loops here;
+// the network also as one call from goal rows to trajectory parameters (GoalParamsImpl).
 // The pure-JAX functions (trajgen.model.irbfn.apply_sparse, trajgen.core.spiral.sample_states)
 // stay the reference; tests/native compares the two, values and Jacobians.
 //
@@ -16,10 +17,12 @@
 #include <cmath>
 #include <cstddef>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <memory>
 #include <mutex>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -104,6 +107,9 @@ TRAJGEN_INLINE void NetPairGeneric(const Net& s, int64_t pair, int64_t r, T* phi
   }
 }
 
+// Centres per SIMD block of NetPair43's lane-wise sums (`native.CENTRE_BLOCK`).
+constexpr int64_t kNetLanes = 16;
+
 // One pair of the default architecture (4 inputs, 3 outputs): a single pass over the centres with
 // scalar accumulators, which the compiler vectorises as reductions.
 template <typename T>
@@ -119,6 +125,35 @@ TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
   const T *i0 = iw, *i1 = iw + K, *i2 = iw + 2 * K, *i3 = iw + 3 * K;
   const T *w0 = w, *w1 = w + K, *w2 = w + 2 * K;
   T* out = static_cast<T*>(s.out) + pair * 3;
+  if (s.jac == nullptr && K % kNetLanes == 0) {
+    // Lane-wise sums, added up once at the end: the compiler's own reduction spills its vector
+    // accumulators and adds them up lane by lane, which cost as much as the loop (K = 100 + 12
+    // zero-weight padding centres, `native.net_tables`).
+    T l0[kNetLanes] = {}, l1[kNetLanes] = {}, l2[kNetLanes] = {};
+    for (int64_t k0 = 0; k0 < K; k0 += kNetLanes) {
+#pragma omp simd
+      for (int l = 0; l < kNetLanes; ++l) {
+        const int64_t k = k0 + l;
+        const T z0 = (x0 - c0[k]) * i0[k], z1 = (x1 - c1[k]) * i1[k];
+        const T z2 = (x2 - c2[k]) * i2[k], z3 = (x3 - c3[k]) * i3[k];
+        const T phi = T(1) / (T(1) + z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3);
+        l0[l] += phi * w0[k];
+        l1[l] += phi * w1[k];
+        l2[l] += phi * w2[k];
+      }
+    }
+    for (int width = kNetLanes / 2; width >= 1; width /= 2) {
+      for (int l = 0; l < width; ++l) {
+        l0[l] += l0[l + width];
+        l1[l] += l1[l + width];
+        l2[l] += l2[l + width];
+      }
+    }
+    out[0] = b[0] + l0[0];
+    out[1] = b[1] + l1[0];
+    out[2] = b[2] + l2[0];
+    return;
+  }
   if (s.jac == nullptr) {
     T a0 = T(0), a1 = T(0), a2 = T(0);
 #pragma omp simd reduction(+ : a0, a1, a2)
@@ -227,33 +262,16 @@ void Parallel(ffi::ThreadPool& pool, int64_t total, int64_t min_per_task, F fn) 
   shared->finished.wait(lock, [&] { return shared->done == chunks; });
 }
 
+// Evaluates the pairs of s whose gamma is not below skip_below times their row's largest, and
+// writes 0 for the others; region indices are checked. The kept pairs are counting-sorted by
+// region first (see NetRangeBody) and shared with the pool when there are 2 * min_per_task.
 template <ffi::DataType DT>
-ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                   ffi::Buffer<DT> gamma, ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths,
-                   ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
-                   int64_t outputs, int64_t centres_per_region, int64_t num_regions,
-                   int64_t per_row, double skip_below, ffi::ResultBuffer<DT> out,
-                   ffi::ResultBuffer<DT>* jac) {
+ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s, const ffi::NativeType<DT>* g,
+                         double skip_below, int64_t min_per_task) {
   using T = ffi::NativeType<DT>;
-  if (inputs <= 0 || outputs <= 0 || centres_per_region <= 0 || num_regions <= 0 || per_row <= 0)
-    return SizeError("irbfn: every size attribute must be positive");
-  const auto table = static_cast<size_t>(num_regions * centres_per_region);
-  const size_t rows = xn.element_count() / static_cast<size_t>(inputs);
-  const size_t pairs = rows * static_cast<size_t>(per_row);
-  if (xn.element_count() != rows * inputs || regions.element_count() != pairs ||
-      gamma.element_count() != pairs ||
-      centres.element_count() != table * inputs || inv_widths.element_count() != table * inputs ||
-      weights.element_count() != table * outputs ||
-      bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
-      out->element_count() != pairs * outputs ||
-      (jac != nullptr && (*jac)->element_count() != pairs * outputs * inputs))
-    return SizeError("irbfn: buffer sizes do not match the attributes");
-  Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(), centres.untyped_data(),
-        inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
-        out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
-        static_cast<int64_t>(rows), per_row, inputs, outputs, centres_per_region, num_regions};
-  // Which pairs to evaluate (see skip_below), then a counting sort of those by region.
-  const T* g = gamma.typed_data();
+  const size_t rows = static_cast<size_t>(s.rows), pairs = rows * s.per_row;
+  const int64_t per_row = s.per_row, outputs = s.outputs, inputs = s.inputs;
+  const int64_t num_regions = s.num_regions;
   T* o = static_cast<T*>(s.out);
   T* jv = static_cast<T*>(s.jac);
   std::vector<char> keep(pairs);
@@ -282,7 +300,7 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
   std::vector<int64_t> order(kept), next(start.begin(), start.end() - 1);
   for (size_t i = 0; i < pairs; ++i)
     if (keep[i]) order[next[s.regions[i]]++] = static_cast<int64_t>(i);
-  Parallel(pool, kept, 1024, [&](int64_t begin, int64_t end) {
+  Parallel(pool, kept, min_per_task, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
       NetRangeF32(s, order.data(), begin, end);
     } else {
@@ -290,6 +308,33 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
     }
   });
   return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
+                   ffi::Buffer<DT> gamma, ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths,
+                   ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
+                   int64_t outputs, int64_t centres_per_region, int64_t num_regions,
+                   int64_t per_row, double skip_below, ffi::ResultBuffer<DT> out,
+                   ffi::ResultBuffer<DT>* jac) {
+  if (inputs <= 0 || outputs <= 0 || centres_per_region <= 0 || num_regions <= 0 || per_row <= 0)
+    return SizeError("irbfn: every size attribute must be positive");
+  const auto table = static_cast<size_t>(num_regions * centres_per_region);
+  const size_t rows = xn.element_count() / static_cast<size_t>(inputs);
+  const size_t pairs = rows * static_cast<size_t>(per_row);
+  if (xn.element_count() != rows * inputs || regions.element_count() != pairs ||
+      gamma.element_count() != pairs ||
+      centres.element_count() != table * inputs || inv_widths.element_count() != table * inputs ||
+      weights.element_count() != table * outputs ||
+      bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
+      out->element_count() != pairs * outputs ||
+      (jac != nullptr && (*jac)->element_count() != pairs * outputs * inputs))
+    return SizeError("irbfn: buffer sizes do not match the attributes");
+  Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(), centres.untyped_data(),
+        inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
+        out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
+        static_cast<int64_t>(rows), per_row, inputs, outputs, centres_per_region, num_regions};
+  return EvaluatePairs<DT>(pool, s, gamma.typed_data(), skip_below, 1024);
 }
 
 template <ffi::DataType DT>
@@ -543,6 +588,229 @@ ffi::Error SpiralJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buf
                         cos_series, states, &jac);
 }
 
+
+// ---------------------------------------------------------------------------------------------
+// Trajectory parameters from goal rows: the sparse IRBFN's inputs, neighbour regions,
+// indicators, pairs and sums, and the parameter columns, in one call
+//
+// What trajgen.model.predict.predict_params computes around the pair kernel above, as loops. The
+// network's input d is goal column input_columns[d]. For split dim j (input split_dims[j]),
+// t = (x - region_low) / region_size, the first of the m nearest cells is
+// clip(floor(t + 1/2 - m/2), 0, cells - m), and each cell c of the m weighs
+// sigmoid(2 zeta (high_c - x)) sigmoid(2 zeta (x - low_c)). A region of the P = prod m neighbour
+// block (row-major, last split dim fastest) has gamma = the product of its cells' weights; then
+// y = (sum_p gamma_p out_p) * output_scale + output_mean, with xn = (x - input_mean) / input_scale.
+// Parameter column q is y[param_sources[q]] when that is >= 0, else goal column
+// -1 - param_sources[q]. The arithmetic follows the JAX form's order and dtype; exp is a
+// polynomial (ExpPoly) accurate to about an ulp, so the indicators agree with XLA's to rounding.
+
+// exp(x) for |x| within the format's range, as a range reduction by ln 2 and a Taylor polynomial
+// of r in [-ln2/2, ln2/2]; every branch is a select, so loops over it vectorise. Arguments are
+// clamped to [-kExpLimit, kExpLimit] (float 87, double 708: the result stays a normal number).
+template <typename T>
+struct ExpTerms;
+template <>
+struct ExpTerms<float> {
+  static constexpr int kTerms = 8;  // r^8 / 8! < 6e-9 at |r| = ln2 / 2
+  static constexpr float kLimit = 87.0f;
+};
+template <>
+struct ExpTerms<double> {
+  static constexpr int kTerms = 14;  // r^14 / 14! < 4e-18
+  static constexpr double kLimit = 708.0;
+};
+
+template <typename T>
+TRAJGEN_INLINE T ExpPoly(T x) {
+  using Bits = std::conditional_t<sizeof(T) == 4, int32_t, int64_t>;
+  constexpr int kMantissa = std::numeric_limits<T>::digits - 1;
+  constexpr Bits kBias = std::numeric_limits<T>::max_exponent - 1;
+  const T ln2_hi = T(0.693145751953125), ln2_lo = T(1.42860682030941723212e-6);
+  const T log2e = T(1.44269504088896340735992468100189214);
+  x = x < -ExpTerms<T>::kLimit ? -ExpTerms<T>::kLimit : x;
+  x = x > ExpTerms<T>::kLimit ? ExpTerms<T>::kLimit : x;
+  const T k = (x * log2e + kRound<T>) - kRound<T>;
+  const T r = (x - k * ln2_hi) - k * ln2_lo;
+  T acc = T(1);
+  for (int i = ExpTerms<T>::kTerms; i >= 1; --i) acc = T(1) + acc * r / T(i);
+  const Bits bits = (static_cast<Bits>(k) + kBias) << kMantissa;
+  T scale;
+  std::memcpy(&scale, &bits, sizeof(T));
+  return acc * scale;
+}
+
+// The columns, grid and normalisation, from the attributes (checked by GoalParamsImpl).
+constexpr int64_t kMaxInputs = 16;
+
+struct Grid {
+  ffi::Span<const int64_t> input_columns, split_dims, num_cells, neighbours;
+  ffi::Span<const double> region_low, region_size, zeta;
+  ffi::Span<const double> input_mean, input_scale, output_mean, output_scale;
+};
+
+// Rows [begin, end): xn, the sigmoid arguments of every row's m cells (2 per cell, upper edge
+// then lower, split dims in order), and each split dim's first cell.
+template <typename T>
+TRAJGEN_INLINE void GridArguments(const Grid& grid, const T* goals, int64_t width, int64_t D,
+                                  int64_t begin, int64_t end, int64_t edges, T* xn, T* args,
+                                  int64_t* first) {
+  const int64_t J = static_cast<int64_t>(grid.split_dims.size());
+  T xr[kMaxInputs];
+  for (int64_t row = begin; row < end; ++row) {
+    for (int64_t d = 0; d < D; ++d) {
+      xr[d] = goals[row * width + grid.input_columns[d]];
+      xn[row * D + d] = (xr[d] - T(grid.input_mean[d])) / T(grid.input_scale[d]);
+    }
+    T* a = args + row * edges;
+    for (int64_t j = 0; j < J; ++j) {
+      const int64_t m = grid.neighbours[j], cells = grid.num_cells[j];
+      const T v = xr[grid.split_dims[j]];
+      const T t = (v - T(grid.region_low[j])) / T(grid.region_size[j]);
+      T f = std::floor((t + T(0.5)) - T(0.5 * static_cast<double>(m)));
+      f = f < T(0) ? T(0) : f;
+      f = f > T(cells - m) ? T(cells - m) : f;
+      const int64_t c0 = f == f ? static_cast<int64_t>(f) : 0;  // NaN input: cell 0, NaN out
+      first[row * J + j] = c0;
+      const T two_zeta = T(2.0 * grid.zeta[j]);
+      for (int64_t i = 0; i < m; ++i) {
+        const double low = grid.region_low[j] + static_cast<double>(c0 + i) * grid.region_size[j];
+        const double high = grid.region_low[j] +
+                            static_cast<double>(c0 + i + 1) * grid.region_size[j];
+        *a++ = two_zeta * (T(high) - v);
+        *a++ = two_zeta * (v - T(low));
+      }
+    }
+  }
+}
+
+// sigmoid(a) = 1 / (1 + exp(-a)) over a whole array (vectorised).
+template <typename T>
+TRAJGEN_INLINE void SigmoidInPlace(T* a, int64_t count) {
+#pragma omp simd
+  for (int64_t i = 0; i < count; ++i) a[i] = T(1) / (T(1) + ExpPoly<T>(-a[i]));
+}
+
+TRAJGEN_CLONES void SigmoidF32(float* a, int64_t count) { SigmoidInPlace<float>(a, count); }
+TRAJGEN_CLONES void SigmoidF64(double* a, int64_t count) { SigmoidInPlace<double>(a, count); }
+
+template <ffi::DataType DT>
+ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buffer<DT> centres,
+                          ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
+                          ffi::Buffer<DT> bias, int64_t goal_width, int64_t centres_per_region,
+                          double skip_below, ffi::Span<const int64_t> input_columns,
+                          ffi::Span<const int64_t> param_sources,
+                          ffi::Span<const int64_t> split_dims, ffi::Span<const int64_t> num_cells,
+                          ffi::Span<const int64_t> neighbours, ffi::Span<const double> region_low,
+                          ffi::Span<const double> region_size, ffi::Span<const double> zeta,
+                          ffi::Span<const double> input_mean, ffi::Span<const double> input_scale,
+                          ffi::Span<const double> output_mean,
+                          ffi::Span<const double> output_scale, ffi::ResultBuffer<DT> params) {
+  using T = ffi::NativeType<DT>;
+  const Grid grid{input_columns, split_dims, num_cells, neighbours, region_low, region_size,
+                  zeta, input_mean, input_scale, output_mean, output_scale};
+  const int64_t inputs = static_cast<int64_t>(input_columns.size());
+  const int64_t outputs = static_cast<int64_t>(output_mean.size());
+  const int64_t width = static_cast<int64_t>(param_sources.size());
+  const size_t J = split_dims.size();
+  if (goal_width <= 0 || inputs <= 0 || inputs > kMaxInputs || outputs <= 0 ||
+      outputs > kMaxInputs ||
+      centres_per_region <= 0 || J == 0 || num_cells.size() != J || neighbours.size() != J ||
+      region_low.size() != J || region_size.size() != J || zeta.size() != J ||
+      input_mean.size() != size_t(inputs) || input_scale.size() != size_t(inputs) ||
+      output_scale.size() != size_t(outputs))
+    return SizeError("goal params: the column, grid and normalisation attributes do not match");
+  for (int64_t d = 0; d < inputs; ++d)
+    if (input_columns[d] < 0 || input_columns[d] >= goal_width)
+      return SizeError("goal params: an input column is outside the goal row");
+  for (int64_t q = 0; q < width; ++q)
+    if (param_sources[q] >= outputs || -1 - param_sources[q] >= goal_width)
+      return SizeError("goal params: a parameter column's source is out of range");
+  int64_t num_regions = 1, per_row = 1, edges = 0;
+  std::vector<int64_t> strides(J);
+  for (size_t j = J; j-- > 0;) {
+    if (split_dims[j] < 0 || split_dims[j] >= inputs || neighbours[j] < 1 ||
+        num_cells[j] < neighbours[j])
+      return SizeError("goal params: a split dim, its cells or its neighbours are out of range");
+    strides[j] = num_regions;
+    num_regions *= num_cells[j];
+    per_row *= neighbours[j];
+    edges += 2 * neighbours[j];
+  }
+  const auto table = static_cast<size_t>(num_regions * centres_per_region);
+  const size_t rows = goals.element_count() / static_cast<size_t>(goal_width);
+  const size_t pairs = rows * static_cast<size_t>(per_row);
+  if (goals.element_count() != rows * goal_width || centres.element_count() != table * inputs ||
+      inv_widths.element_count() != table * inputs ||
+      weights.element_count() != table * outputs ||
+      bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
+      params->element_count() != rows * width)
+    return SizeError("goal params: buffer sizes do not match the attributes");
+  const int64_t n = static_cast<int64_t>(rows);
+  std::vector<T> xn(rows * inputs), args(rows * edges), gamma(pairs), pair_out(pairs * outputs);
+  std::vector<int64_t> first(rows * J);
+  std::vector<int32_t> regions(pairs);
+  GridArguments<T>(grid, goals.typed_data(), goal_width, inputs, 0, n, edges, xn.data(),
+                   args.data(), first.data());
+  if constexpr (DT == ffi::F32) {
+    SigmoidF32(args.data(), n * edges);
+  } else {
+    SigmoidF64(args.data(), n * edges);
+  }
+  // The block's pairs, row-major with the last split dim fastest: pair p's region is the row's
+  // first region plus region_offset[p], and its factor for split dim j is the product of the two
+  // sigmoids at edge_of[p * J + j] in the row's arguments.
+  std::vector<int64_t> region_offset(per_row, 0), edge_of(per_row * J);
+  for (int64_t p = 0; p < per_row; ++p) {
+    int64_t rest = p, at = edges;
+    for (size_t j = J; j-- > 0;) {
+      const int64_t cell = rest % neighbours[j];
+      rest /= neighbours[j];
+      at -= 2 * neighbours[j];
+      region_offset[p] += cell * strides[j];
+      edge_of[p * J + j] = at + 2 * cell;
+    }
+  }
+  // gamma multiplied in the JAX form's order: split dims first to last.
+  for (int64_t row = 0; row < n; ++row) {
+    const T* w = args.data() + row * edges;
+    int64_t base = 0;
+    for (size_t j = 0; j < J; ++j) base += first[row * J + j] * strides[j];
+    for (int64_t p = 0; p < per_row; ++p) {
+      T g = T(1);
+      for (size_t j = 0; j < J; ++j) {
+        const T* edge = w + edge_of[p * J + j];
+        g = g * (edge[0] * edge[1]);
+      }
+      regions[row * per_row + p] = static_cast<int32_t>(base + region_offset[p]);
+      gamma[row * per_row + p] = g;
+    }
+  }
+  Net s{xn.data(), regions.data(), gamma.data(), centres.untyped_data(),
+        inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(), pair_out.data(),
+        nullptr, n, per_row, inputs, outputs, centres_per_region, num_regions};
+  // Shared with the pool only from about 2,000 rows on: on the 2-core machine of
+  // docs/benchmarks.md handing half of a 512-row batch (about 1,900 kept pairs) to the pool made
+  // the median call slower (0.20 ms against 0.17 ms alone), the thread's wake-up costing more
+  // than the half it computes.
+  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), skip_below, 4096);
+  if (error.failure()) return error;
+  const T* g = goals.typed_data();
+  T* out = params->typed_data();
+  T y[kMaxInputs];
+  for (int64_t row = 0; row < n; ++row) {
+    for (int64_t q = 0; q < outputs; ++q) {
+      T acc = T(0);
+      for (int64_t p = 0; p < per_row; ++p)
+        acc += gamma[row * per_row + p] * pair_out[(row * per_row + p) * outputs + q];
+      y[q] = acc * T(output_scale[q]) + T(output_mean[q]);
+    }
+    for (int64_t q = 0; q < width; ++q)
+      out[row * width + q] = param_sources[q] >= 0 ? y[param_sources[q]]
+                                                   : g[row * goal_width - 1 - param_sources[q]];
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define TRAJGEN_NET_BINDING(DT)                       \
@@ -594,5 +862,35 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralJacF32, SpiralJacobian<ffi::F32>,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralJacF64, SpiralJacobian<ffi::F64>,
                               TRAJGEN_SPIRAL_BINDING(ffi::F64).Ret<ffi::Buffer<ffi::F64>>());
 
+#define TRAJGEN_GOAL_PARAMS_BINDING(DT)               \
+  ffi::Ffi::Bind()                                    \
+      .Ctx<ffi::ThreadPool>()                         \
+      .Arg<ffi::Buffer<DT>>() /* goals (n, G) */      \
+      .Arg<ffi::Buffer<DT>>() /* centres (R, D, K) */ \
+      .Arg<ffi::Buffer<DT>>() /* inv_widths (R, D, K) */ \
+      .Arg<ffi::Buffer<DT>>() /* weights (R, O, K) */ \
+      .Arg<ffi::Buffer<DT>>() /* bias (R, O) */       \
+      .Attr<int64_t>("goal_width")                    \
+      .Attr<int64_t>("centres_per_region")            \
+      .Attr<double>("skip_below")                     \
+      .Attr<ffi::Span<const int64_t>>("input_columns") \
+      .Attr<ffi::Span<const int64_t>>("param_sources") \
+      .Attr<ffi::Span<const int64_t>>("split_dims")   \
+      .Attr<ffi::Span<const int64_t>>("num_cells")    \
+      .Attr<ffi::Span<const int64_t>>("neighbours")   \
+      .Attr<ffi::Span<const double>>("region_low")    \
+      .Attr<ffi::Span<const double>>("region_size")   \
+      .Attr<ffi::Span<const double>>("zeta")          \
+      .Attr<ffi::Span<const double>>("input_mean")    \
+      .Attr<ffi::Span<const double>>("input_scale")   \
+      .Attr<ffi::Span<const double>>("output_mean")   \
+      .Attr<ffi::Span<const double>>("output_scale")  \
+      .Ret<ffi::Buffer<DT>>() /* params (n, width) */
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenGoalParamsF32, GoalParamsImpl<ffi::F32>,
+                              TRAJGEN_GOAL_PARAMS_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenGoalParamsF64, GoalParamsImpl<ffi::F64>,
+                              TRAJGEN_GOAL_PARAMS_BINDING(ffi::F64));
+
 // A C symbol that the Python side reads to check it loaded this file's library.
-extern "C" int trajgen_native_abi() { return 2; }
+extern "C" int trajgen_native_abi() { return 3; }

@@ -9,7 +9,8 @@ cost is timed and the float64 solver sees exactly the goals the float32 planner 
 Measured (each with `time.perf_counter` around a call that returns numpy arrays, so it blocks
 until the result is ready; one untimed warm-up call first, which compiles the shape; the calls
 of 1-4 are timed interleaved, round-robin on the same fresh goal set per round, so that load
-from other work on a shared machine falls on all of them alike):
+from other work on a shared machine falls on all of them alike; each runs a few times in a row
+per round, and the first of those, "cold" after other work, is reported beside the rest):
   1. `Planner.run_bucket` (the compiled call, 500 goals padded to the 512 bucket) with params and
      100 states per trajectory, in calls per second ("Hz"); the same through `Planner.generate`
      (validation and splitting in Python); with num_samples=0 (params only); and, to split the
@@ -26,8 +27,8 @@ from other work on a shared machine falls on all of them alike):
      max_batch_rows=1.
   6. Peak RSS and cold start-up time (load + warm-up of every bucket) in a fresh subprocess.
 
-Per-call figures are the median of the timed calls ("Hz" = 1 / median); the best call is shown
-too. Run `python bench/bench_planner.py` (full), `--quick` (fewer repeats, a check run) and
+Per-call figures are the median of the warm calls ("Hz" = 1 / median); the best call and the
+cold median are shown too. JAX's CPU async dispatch is off, as in `trajgen serve`. Run `python bench/bench_planner.py` (full), `--quick` (fewer repeats, a check run) and
 `--no-doc` (do not touch docs/benchmarks.md). Prints a table with PASS/MISS against each target
 and replaces the section named in SECTION of docs/benchmarks.md.
 """
@@ -89,15 +90,16 @@ TARGET_JACOBIAN_COST = 4.0  # at most
 TARGET_BATCHING = 10.0
 
 # Timed calls: rounds of the interleaved loop ("fast": every fast call runs once per round), how
-# often the slow ones run in them (solve, dense, jac), 1-goal requests per engine caller, and how
-# many noisy copies of set P there are (one per round).
+# often the slow ones run in them (solve, dense, jac), how many times in a row each call runs in
+# a round ("burst": the first is cold, the rest warm), 1-goal requests per engine caller, and
+# how many noisy copies of set P there are (one per round).
 # Engine: rounds, each a batched round of `requests` per caller (100 x 64 callers lasts ~0.3 s;
 # 20 gave ~0.1 s, where one scheduler hiccup moved the ratio by 20 %) and a max_batch_rows=1
 # round of `single_requests` per caller (about as long).
-FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "requests": 100, "single_requests": 10,
-        "engine_rounds": 7, "pool": 200}
-QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "requests": 5, "single_requests": 2,
-         "engine_rounds": 2, "pool": 30}
+FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "burst": 3, "requests": 100,
+        "single_requests": 10, "engine_rounds": 7, "pool": 200}
+QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "burst": 2, "requests": 5,
+         "single_requests": 2, "engine_rounds": 2, "pool": 30}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -163,32 +165,42 @@ def blocking(fn, *args):
     return [None if a is None else np.asarray(a) for a in outs]
 
 
-def timed_interleaved(calls: dict, pool: list[np.ndarray], rounds: int) -> dict[str, dict]:
+def timed_interleaved(calls: dict, pool: list[np.ndarray], rounds: int,
+                      burst: int = 1) -> dict[str, dict]:
     """Time several calls round-robin, so that they all see the same load on a shared machine.
 
-    In round i (0 .. rounds - 1) every call whose stride divides i runs once on the fresh goal
-    set pool[i % len(pool)], each timed on its own. Warm the calls up (compile) before this.
+    In round i (0 .. rounds - 1) every call whose stride divides i runs `burst` times in a row on
+    the fresh goal set pool[i % len(pool)], each timed on its own. With burst > 1 the first call
+    of each burst is "cold" (it follows other calls, which took the caches and may have left
+    JAX's pool threads spinning) and the others "warm" (a call following itself, as batches of
+    one variant follow each other in a loaded server); the figures are the warm calls', the
+    cold median is kept beside them. Warm the calls up (compile) before this.
 
     Args:
       calls: name -> (fn(goals), stride); a slow call gets a stride above 1 and runs less often.
       pool: noisy goal sets, `(500, 5)` float32 each.
       rounds: number of rounds.
+      burst: calls in a row per call and round (1: every call is cold and counts).
     Returns:
-      name -> dict median_s, best_s, hz (1 / median), best_hz, repeats.
+      name -> dict median_s, best_s, hz (1 / median), best_hz, repeats (timed calls counted),
+      cold_median_s (the first calls of the bursts).
     """
     times: dict[str, list[float]] = {name: [] for name in calls}
     for i in range(rounds):
         goals = pool[i % len(pool)]
         for name, (fn, stride) in calls.items():
             if i % stride == 0:
-                t0 = time.perf_counter()
-                fn(goals)
-                times[name].append(time.perf_counter() - t0)
+                for _ in range(burst):
+                    t0 = time.perf_counter()
+                    fn(goals)
+                    times[name].append(time.perf_counter() - t0)
     out = {}
     for name, ts in times.items():
-        median, best = float(np.median(ts)), min(ts)
+        cold, warm = ts[::burst], [t for j, t in enumerate(ts) if burst == 1 or j % burst]
+        median, best = float(np.median(warm)), min(warm)
         out[name] = {"median_s": median, "best_s": best, "hz": 1.0 / median,
-                     "best_hz": 1.0 / best, "repeats": len(ts)}
+                     "best_hz": 1.0 / best, "repeats": len(warm),
+                     "cold_median_s": float(np.median(cold))}
     return out
 
 
@@ -301,7 +313,8 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
     sp = blocking(sparse_fn, weights, jnp.asarray(pool[0]))[0]
     de = blocking(dense_fn, weights, jnp.asarray(pool[0]))[0]
     r["dense_sparse_diff"] = float(np.abs(sp - de).max())
-    r.update(timed_interleaved(calls, pool, reps["fast"]))
+    r.update(timed_interleaved(calls, pool, reps["fast"], reps["burst"]))
+    r["burst"] = reps["burst"]
     r["rss_all_mib"] = max_rss_mib()
     return r
 
@@ -433,13 +446,24 @@ def ms(seconds: float) -> str:
 
 def timing_cell(t: dict) -> str:
     return (f"{ms(t['median_s'])} ({t['hz']:,.0f} Hz; best {t['best_hz']:,.0f} Hz; "
-            f"{t['repeats']} calls)")
+            f"{t['repeats']} calls; cold {ms(t['cold_median_s'])})")
+
+
+def speedup(r: dict, slow: str, fast: str) -> tuple[float, str]:
+    """The warm median ratio r[slow] / r[fast], and a cell with the cold ratio beside it."""
+    warm = r[slow]["median_s"] / r[fast]["median_s"]
+    cold = r[slow]["cold_median_s"] / r[fast]["cold_median_s"]
+    return warm, f"{warm:.1f}x (cold {cold:.1f}x)"
 
 
 def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
     """(measurement, figure, target, verdict) rows of the table."""
     n = r["n"]
     k = r["refine_k"]
+    dense_ratio, dense_cell = speedup(r, "dense_plan", "sparse_plan")
+    raw_ratio, raw_cell = speedup(r, "solve", "params_only")
+    refined_ratio, refined_cell = speedup(r, "solve", "refined")
+    jacobian_cost, jacobian_cell = speedup(r, "jacobians", "run_bucket")
     rows = [
         (f"1. set P, {n} goals, params + {NUM_SAMPLES} states, `run_bucket` ({r['bucket']} bucket)",
          timing_cell(r["run_bucket"]), f">= {TARGET_HZ:,.0f} Hz",
@@ -461,10 +485,8 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
          timing_cell(r["dense_plan"]), "", ""),
         (f"   sparse network + {NUM_SAMPLES} states, same composition",
          timing_cell(r["sparse_plan"]), "", ""),
-        ("   speed ratio sparse / dense (full planner function)",
-         f"{r['dense_plan']['median_s'] / r['sparse_plan']['median_s']:.1f}x",
-         f">= {TARGET_DENSE_RATIO:.0f}x",
-         verdict(r["dense_plan"]["median_s"] / r["sparse_plan"]["median_s"] >= TARGET_DENSE_RATIO)),
+        ("   speed ratio sparse / dense (full planner function)", dense_cell,
+         f">= {TARGET_DENSE_RATIO:.0f}x", verdict(dense_ratio >= TARGET_DENSE_RATIO)),
         ("   network alone: dense / sparse",
          f"{r['dense_network']['median_s'] / r['network_only']['median_s']:.1f}x "
          f"(dense {ms(r['dense_network']['median_s'])}); max abs(dense - sparse) of the params "
@@ -475,32 +497,25 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
          f"{r['solve_residual_max']:.1e}, max true endpoint error {r['solve_error_max']:.1e}",
          "", ""),
         ("   raw network (params only) vs solve",
-         f"{r['solve']['median_s'] / r['params_only']['median_s']:.1f}x; network endpoint error "
-         f"mean {r['raw_error_mean']:.1e}, max {r['raw_error_max']:.1e}",
-         f">= {TARGET_RAW_VS_SOLVE:.0f}x",
-         verdict(r["solve"]["median_s"] / r["params_only"]["median_s"] >= TARGET_RAW_VS_SOLVE)),
-        ("   network alone vs solve",
-         f"{r['solve']['median_s'] / r['network_only']['median_s']:.1f}x", "", ""),
+         f"{raw_cell}; network endpoint error mean {r['raw_error_mean']:.1e}, max "
+         f"{r['raw_error_max']:.1e}", f">= {TARGET_RAW_VS_SOLVE:.0f}x",
+         verdict(raw_ratio >= TARGET_RAW_VS_SOLVE)),
+        ("   network alone vs solve", speedup(r, "solve", "network_only")[1], "", ""),
         (f"   raw network + {NUM_SAMPLES} states vs solve (params only)",
-         f"{r['solve']['median_s'] / r['run_bucket']['median_s']:.1f}x", "", ""),
+         speedup(r, "solve", "run_bucket")[1], "", ""),
         (f"   network + refine_steps={r['refine_timed_k']} (params only)"
          + ("" if k else f", no k <= {MAX_REFINE_TRY} reached {REFINE_TARGET:g}"),
          timing_cell(r["refined"]) + f"; max endpoint error "
          f"{r['refine'][r['refine_timed_k']]['error_max']:.1e}",
          f"all errors <= {REFINE_TARGET:g}", verdict(k is not None)),
-        ("   network + refinement vs solve",
-         f"{r['solve']['median_s'] / r['refined']['median_s']:.1f}x",
-         f">= {TARGET_REFINED_VS_SOLVE:.0f}x",
-         verdict(k is not None
-                 and r["solve"]["median_s"] / r["refined"]["median_s"] >= TARGET_REFINED_VS_SOLVE)),
+        ("   network + refinement vs solve", refined_cell, f">= {TARGET_REFINED_VS_SOLVE:.0f}x",
+         verdict(k is not None and refined_ratio >= TARGET_REFINED_VS_SOLVE)),
         (f"   network + refinement + {NUM_SAMPLES} states", timing_cell(r["refined_states"]),
          "", ""),
         (f"4. jacobians=True, {NUM_SAMPLES} states", timing_cell(r["jacobians"]), "", ""),
         ("   jacobians=True with kernels=\"jax\"", timing_cell(r["jax_jacobians"]), "", ""),
-        ("   cost relative to the plain call",
-         f"{r['jacobians']['median_s'] / r['run_bucket']['median_s']:.2f}x",
-         f"<= {TARGET_JACOBIAN_COST:.0f}x",
-         verdict(r["jacobians"]["median_s"] / r["run_bucket"]["median_s"] <= TARGET_JACOBIAN_COST)),
+        ("   cost relative to the plain call", jacobian_cell, f"<= {TARGET_JACOBIAN_COST:.0f}x",
+         verdict(jacobian_cost <= TARGET_JACOBIAN_COST)),
     ]
     b, s = e["batched"], e["single"]
     for name, x, label in (("batched", b, f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}"),
@@ -630,10 +645,14 @@ docstring gives the method).
   solver gets the same float32 values in float64), {len(pool)} copies cycled.
 - Timing: `time.perf_counter` around each call, which returns numpy arrays (so it waits for the
   result); one untimed warm-up call of each first (compilation). The calls of sections 1-4 are
-  timed interleaved: {reps['fast']} rounds, each running every fast call once on that round's
-  noisy copy (the solver, the Jacobians and the dense form in every few rounds), so all of them
-  see the same load. Figures are the median call ("Hz" = calls per second = 1 / median; each
-  call plans all 500 goals); the best call is in brackets. Ratios use medians.
+  timed interleaved: {reps['fast']} rounds, each running every fast call {r['burst']} times in a
+  row on that round's noisy copy (the solver, the Jacobians and the dense form in every few
+  rounds), so all of them see the same load. The first call of each such burst is "cold": it
+  follows other work, which took the caches and may have left JAX's pool threads spinning (the
+  figure in brackets, "cold"); the others are "warm", a call following itself, as the batches
+  of one variant follow each other in a loaded server. Figures and verdicts are the median warm
+  call ("Hz" = calls per second = 1 / median; each call plans all 500 goals; the best call is in
+  brackets); ratios are of medians, the cold medians' ratio beside them.
 - JAX's asynchronous CPU dispatch is {"on" if jax_async else "off"} in this process and the cold-start one
   (`set_cpu_async_dispatch()`, as `trajgen serve` runs by default): a call runs on the calling
   thread.

@@ -11,6 +11,7 @@ import pytest
 
 from trajgen import native
 from trajgen.core import spiral
+from trajgen.limits import DEFAULT_VEHICLE, SERVING_TOLERANCE
 from trajgen.engine.planner import Planner, Variant
 from trajgen.model import irbfn
 from trajgen.model.artifact import bundled_model_dir, load_model
@@ -205,6 +206,34 @@ def test_goal_params_kernel_rejects_layouts_that_do_not_fit(model):
                          (layout._replace(num_cells=(11, 10, 9)), "buffer sizes do not match")):
         with pytest.raises(Exception, match=message):
             jax.block_until_ready(native.goal_params(goals, tables, bad))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_plan_checks_kernel_equals_the_jax_checks(dtype):
+    # States, endpoint error, convergence and feasibility from one kernel call against the JAX
+    # functions the planner uses without the kernels, on params that are feasible, infeasible,
+    # near the limit, of zero or negative length, and not finite.
+    rng = np.random.default_rng(6)
+    params = np.concatenate([rng.uniform(-0.6, 0.6, (400, 4)), rng.uniform(0.5, 12.0, (400, 1))], 1)
+    params[:20, :4] = 0.0  # straight
+    params[20:40, 1:3] = params[20:40, [0]]  # constant curvature
+    params[40, 4], params[41, 4], params[42, 0], params[43, 4] = 0.0, -1.0, np.nan, np.inf
+    goals = np.concatenate([rng.normal(size=(400, 3)), np.zeros((400, 2))], 1)
+    with jax.enable_x64(dtype == np.float64):
+        p, g = jnp.asarray(params, dtype), jnp.asarray(goals, dtype)
+        limit = spiral.curvature_limit(DEFAULT_VEHICLE, dtype)
+        # the goal of row 50 is its own endpoint: converged
+        g = g.at[50, :3].set(jnp.asarray(spiral.sample_states(p[50], 2)[-1, 1:4], dtype))
+        states, error, feasible, converged = jax.jit(
+            lambda p, g: native.plan_checks(p, g, limit, 7, SERVING_TOLERANCE))(p, g)
+        want_states = native.sample_states(p, 7)
+        want_error = jnp.abs(want_states[:, -1, 1:4] - g[:, :3])
+        want_feasible = jax.vmap(spiral.is_feasible)(p)
+        np.testing.assert_array_equal(states, want_states)
+        np.testing.assert_array_equal(error, want_error)
+        np.testing.assert_array_equal(feasible, want_feasible)
+        np.testing.assert_array_equal(converged, jnp.max(want_error, axis=1) <= SERVING_TOLERANCE)
+        assert 0 < int(feasible.sum()) < 400 and not feasible[40:44].any() and converged[50]
 
 
 GOALS = np.array([

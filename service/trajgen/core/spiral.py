@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -358,5 +359,10 @@ def is_feasible(params: Array, vehicle: VehicleProfile = DEFAULT_VEHICLE) -> Arr
     """
     ok_length = _arc_length(params) > 0
     finite = jnp.all(jnp.isfinite(params))
-    limit = jnp.tan(jnp.asarray(vehicle.max_steering_angle_rad, params.dtype)) / vehicle.wheelbase_m
-    return ok_length & finite & (max_abs_curvature(params) <= limit * (1 + 1e-9))
+    return ok_length & finite & (max_abs_curvature(params) <= curvature_limit(vehicle, params.dtype))
+
+
+def curvature_limit(vehicle: VehicleProfile, dtype: Any) -> Array:
+    """`()`: the largest |kappa| `is_feasible` accepts, tan(delta_max) / L (plus 1e-9 relative)."""
+    limit = jnp.tan(jnp.asarray(vehicle.max_steering_angle_rad, dtype)) / vehicle.wheelbase_m
+    return limit * (1 + 1e-9)

@@ -283,15 +283,25 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
             out["jacobian_states"] = chain_jacobians(by_params, jacobian_params)
         else:
             params = jax.vmap(params_of)(goals)
-            states = states_of(params, num_states)
-        endpoint_error = jnp.abs(states[:, -1, 1:4] - goals[:, :3])
+        if uses_native(weights) and not variant.jacobians:
+            # The states and checks from one kernel call: on the CPU every XLA operation is a
+            # step of its own, and the four checks cost more than the kernel's work for them.
+            states, endpoint_error, feasible, converged = native.plan_checks(
+                params, goals, spiral.curvature_limit(variant.vehicle, params.dtype),
+                num_states, SERVING_TOLERANCE)
+        else:
+            if not variant.jacobians:
+                states = states_of(params, num_states)
+            endpoint_error = jnp.abs(states[:, -1, 1:4] - goals[:, :3])
+            feasible = jax.vmap(lambda p: spiral.is_feasible(p, variant.vehicle))(params)
+            converged = jnp.max(endpoint_error, axis=1) <= SERVING_TOLERANCE
         out.update({
             "params": params,
             "states": states[:, : variant.num_samples],
             "endpoint_error": endpoint_error,
             "in_domain": in_model_domain(config, goals),
-            "feasible": jax.vmap(lambda p: spiral.is_feasible(p, variant.vehicle))(params),
-            "converged": jnp.max(endpoint_error, axis=1) <= SERVING_TOLERANCE,
+            "feasible": feasible,
+            "converged": converged,
         })
         if variant.speed_profile:
             out.update(_profile_outputs(variant, params, rows[:, width:],

@@ -9,16 +9,19 @@ values and Jacobians, in float32 and float64.
 
 The network has two forms. `region_outputs` is the per-region head of each (row, neighbour) pair,
 with JAX choosing the neighbours and summing around it; `goal_params` is the whole of it, from
-goal rows to trajectory parameters, in one call (on the CPU every XLA operation around a kernel is
-a separate step, and each cost about as much as the kernel's own work for 500 rows).
+goal rows to trajectory parameters, in one call. Likewise `plan_checks` is `sample_states` with the
+plan's endpoint error, convergence and feasibility (`spiral.is_feasible`) computed in the same
+call. (On the CPU every XLA operation around a kernel is a step of its own, and for 500 rows the
+steps around the network cost about as much as its kernel.)
 
-The functions are jittable and vmappable. The Jacobians of `region_outputs` and `sample_states`
-come from the kernels (a second handler that also returns d outputs / d inputs), wrapped in
-`jax.custom_jvp`, so `jax.jvp`, `jax.jacfwd`, `jax.vjp` and `jax.grad` with respect to the inputs
-work; `goal_params` computes values only (`trajgen.model.predict.native_params` differentiates
-it through `region_outputs`). The tables (the network's weights, the quadrature nodes) are
-constants here: differentiating with respect to them raises, and training uses
-`irbfn.apply_sparse`.
+The functions are jittable, and all but `plan_checks` (which takes whole batches) vmappable. The
+Jacobians of `region_outputs` and `sample_states` come from the kernels (a second handler that
+also returns d outputs / d inputs), wrapped in `jax.custom_jvp`, so `jax.jvp`, `jax.jacfwd`,
+`jax.vjp` and `jax.grad` with respect to the inputs work; `goal_params` and `plan_checks` compute
+values only (`trajgen.model.predict.native_params` differentiates the first through
+`region_outputs`; the planner uses the second without Jacobians). The tables (the network's
+weights, the quadrature nodes) are constants here: differentiating with respect to them raises,
+and training uses `irbfn.apply_sparse`.
 
 `available()` says whether the library was built and loaded; without it (no C++ compiler when the
 package was installed, or a backend other than the CPU) the planner uses the pure-JAX functions.
@@ -53,8 +56,10 @@ _TARGETS = {
     ("spiral", False, np.dtype(np.float64)): "TrajgenSpiralF64",
     ("spiral", True, np.dtype(np.float32)): "TrajgenSpiralJacF32",
     ("spiral", True, np.dtype(np.float64)): "TrajgenSpiralJacF64",
+    ("plan_checks", False, np.dtype(np.float32)): "TrajgenPlanChecksF32",
+    ("plan_checks", False, np.dtype(np.float64)): "TrajgenPlanChecksF64",
 }
-_ABI = 3  # kernels.cc's trajgen_native_abi()
+_ABI = 4  # kernels.cc's trajgen_native_abi()
 
 
 def library_path() -> Path | None:
@@ -334,5 +339,40 @@ def sample_states_and_jacobian(params: Array, num_samples: int) -> tuple[Array, 
     return _states(True, params, num_samples)
 
 
+# ---------------------------------------------------------------------------------------------
+# The checks of a plan
+
+
+def plan_checks(params: Array, goals: Array, limit: Array, num_samples: int,
+                tolerance: float) -> tuple[Array, Array, Array, Array]:
+    """A plan's states and checks from one kernel call: `sample_states`, then the endpoint error,
+    convergence and feasibility as the planner computes them in JAX (`spiral.is_feasible`).
+    Values only (no derivatives).
+
+    Args:
+      params: `(n, 5)` float32 or float64.
+      goals: `(n, G)` rows whose first three columns are the goal's x, y, theta.
+      limit: `()` the largest feasible |kappa| (`spiral.curvature_limit`), params' dtype.
+      num_samples: static int >= 2.
+      tolerance: converged means max(endpoint_error) <= tolerance.
+    Returns:
+      states `(n, S, 5)`, endpoint_error `(n, 3)`, feasible `(n,)` bool, converged `(n,)` bool.
+    """
+    if num_samples < 2:
+        raise ValueError(f"num_samples must be at least 2, got {num_samples}")
+    n, dtype = params.shape[0], params.dtype
+    *tables, per_gap = _sampling_tables(num_samples)
+    results = [jax.ShapeDtypeStruct((n, num_samples, 5), dtype),
+               jax.ShapeDtypeStruct((n, 3), dtype), jax.ShapeDtypeStruct((n,), jnp.bool_),
+               jax.ShapeDtypeStruct((n,), jnp.bool_)]
+    return _call(_target("plan_checks", False, dtype), results, params, goals.astype(dtype),
+                 jnp.reshape(limit, (1,)).astype(dtype),
+                 *(jnp.asarray(t, dtype) for t in tables), samples=np.int64(num_samples),
+                 per_gap=np.int64(per_gap),
+                 curvature_basis=np.asarray(spiral.CURVATURE_BASIS, np.float64).ravel(),
+                 tolerance=np.float64(tolerance), **_trig_attrs(dtype))
+
+
 __all__ = ["NetLayout", "NetTables", "available", "goal_params", "library_path", "net_tables",
-           "region_outputs", "sample_states", "sample_states_and_jacobian", "unavailable_reason"]
+           "plan_checks", "region_outputs", "sample_states", "sample_states_and_jacobian",
+           "unavailable_reason"]

@@ -443,6 +443,7 @@ TRAJGEN_INLINE void SinCos(T th, const SinCosConstants<T>& k, T& sin_out, T& cos
 // Trajectories are computed kLanes at a time, one per SIMD lane: every step of the quadrature and
 // of the running sums is then the same vector operation across the lanes.
 constexpr int kLanes = 8;
+constexpr int64_t kMinNodesPerTask = 32768;
 
 template <typename T, bool kJac>
 TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, int64_t t0,
@@ -557,7 +558,13 @@ ffi::Error SpiralImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<
            u_samples.untyped_data(), states->untyped_data(),
            jac != nullptr ? (*jac)->untyped_data() : nullptr, static_cast<int64_t>(n),
            samples, per_gap};
-  Parallel(pool, static_cast<int64_t>(n), 8 * kLanes, [&](int64_t begin, int64_t end) {
+  // Shared with the pool from kMinNodesPerTask quadrature nodes a task: below that the thread's
+  // wake-up cost more than its half (docs/benchmarks.md's machine: 512 trajectories of 2 samples,
+  // 48 nodes each, took 0.06 ms shared against 0.04 ms alone; of 100 samples, 198 nodes each,
+  // 0.18 ms shared against 0.25 ms alone).
+  const int64_t nodes = static_cast<int64_t>(G);
+  const int64_t per_task = std::max<int64_t>(8 * kLanes, (kMinNodesPerTask + nodes - 1) / nodes);
+  Parallel(pool, static_cast<int64_t>(n), per_task, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
       SpiralRangeF32(s, kc, begin, end);
     } else {
@@ -588,6 +595,96 @@ ffi::Error SpiralJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buf
                         cos_series, states, &jac);
 }
 
+
+// ---------------------------------------------------------------------------------------------
+// The checks of a plan: states, endpoint error, convergence and feasibility in one call
+//
+// What trajgen.engine.planner.build_plan_fn computes in JAX from the params of a plan without
+// Jacobians: the sampled states (as SpiralImpl), endpoint_error = |the last state's (x, y, theta)
+// - the goal's|, converged = max(endpoint_error) <= tolerance (NaN: false), and feasible =
+// sf > 0, every param finite and spiral.max_abs_curvature(params) <= limit, the latter with the
+// same candidates (the ends, and the real roots of kappa' in [0, 1]) and the same arithmetic.
+
+template <typename T>
+TRAJGEN_INLINE T NanMax(T a, T b) { return (a != a || b != b) ? (a + b) : (a > b ? a : b); }
+
+// spiral.max_abs_curvature of one trajectory; basis: CURVATURE_BASIS (4 x 4, row-major).
+template <typename T>
+TRAJGEN_INLINE T MaxAbsCurvature(const T* p, const double* basis) {
+  T alpha[4];
+  for (int j = 0; j < 4; ++j) {
+    T acc = p[0] * T(basis[j]);
+    for (int i = 1; i < 4; ++i) acc = acc + p[i] * T(basis[i * 4 + j]);
+    alpha[j] = acc;
+  }
+  const T tiny = T(1e-12);
+  const T qa = T(3) * alpha[3], qb = T(2) * alpha[2], qc = alpha[1];
+  const T disc = qb * qb - T(4) * qa * qc;
+  const bool has_real = disc >= T(0);
+  const T root = std::sqrt(has_real ? disc : T(0));
+  const T q = T(-0.5) * (qb + (qb >= T(0) ? root : -root));
+  const bool ok1 = std::abs(qa) > tiny, ok2 = std::abs(q) > tiny, ok_lin = std::abs(qb) > tiny;
+  const T u1 = q / (ok1 ? qa : T(1)), u2 = qc / (ok2 ? q : T(1)), u_lin = -qc / (ok_lin ? qb : T(1));
+  const bool quadratic = ok1;
+  const T candidates[5] = {quadratic && has_real && ok1 ? u1 : T(0),
+                           quadratic && has_real && ok2 ? u2 : T(0),
+                           !quadratic && ok_lin ? u_lin : T(0), T(0), T(1)};
+  T largest = T(0);
+  for (int c = 0; c < 5; ++c) {
+    T u = candidates[c];
+    u = u < T(0) ? T(0) : u;  // jnp.clip: NaN stays NaN
+    u = u > T(1) ? T(1) : u;
+    const T kappa = alpha[0] + u * (alpha[1] + u * (alpha[2] + u * alpha[3]));
+    largest = c == 0 ? std::abs(kappa) : NanMax(largest, std::abs(kappa));
+  }
+  return largest;
+}
+
+template <ffi::DataType DT>
+ffi::Error PlanChecksImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<DT> goals,
+                          ffi::Buffer<DT> limit, ffi::Buffer<DT> heading_nodes,
+                          ffi::Buffer<DT> node_weights, ffi::Buffer<DT> heading_samples,
+                          ffi::Buffer<DT> curvature_samples, ffi::Buffer<DT> u_samples,
+                          int64_t samples, int64_t per_gap, ffi::Span<const double> half_pi,
+                          ffi::Span<const double> sin_series, ffi::Span<const double> cos_series,
+                          ffi::Span<const double> curvature_basis, double tolerance,
+                          ffi::ResultBuffer<DT> states, ffi::ResultBuffer<DT> endpoint_error,
+                          ffi::ResultBuffer<ffi::PRED> feasible,
+                          ffi::ResultBuffer<ffi::PRED> converged) {
+  using T = ffi::NativeType<DT>;
+  const size_t n = params.element_count() / 5;
+  if (curvature_basis.size() != 16 || limit.element_count() != 1 || n == 0 ||
+      goals.element_count() % n != 0 || goals.element_count() / n < 3 ||
+      endpoint_error->element_count() != n * 3 || feasible->element_count() != n ||
+      converged->element_count() != n)
+    return SizeError("plan checks: buffer sizes do not match the params");
+  ffi::Error error = SpiralImpl<DT>(pool, params, heading_nodes, node_weights, heading_samples,
+                                    curvature_samples, u_samples, samples, per_gap, half_pi,
+                                    sin_series, cos_series, states, nullptr);
+  if (error.failure()) return error;
+  const size_t width = goals.element_count() / n, S = static_cast<size_t>(samples);
+  const T* p = params.typed_data();
+  const T* g = goals.typed_data();
+  const T* st = states->typed_data();
+  const T bound = limit.typed_data()[0], tol = T(tolerance);
+  T* err = endpoint_error->typed_data();
+  bool* ok = feasible->typed_data();
+  bool* done = converged->typed_data();
+  for (size_t row = 0; row < n; ++row) {
+    const T* last = st + (row * S + S - 1) * 5;
+    T worst = T(0);
+    for (int c = 0; c < 3; ++c) {
+      err[row * 3 + c] = std::abs(last[1 + c] - g[row * width + c]);
+      worst = c == 0 ? err[row * 3] : NanMax(worst, err[row * 3 + c]);
+    }
+    done[row] = worst <= tol;
+    const T* q = p + row * 5;
+    bool finite = true;
+    for (int c = 0; c < 5; ++c) finite = finite && std::isfinite(q[c]);
+    ok[row] = q[4] > T(0) && finite && MaxAbsCurvature(q, curvature_basis.begin()) <= bound;
+  }
+  return ffi::Error::Success();
+}
 
 // ---------------------------------------------------------------------------------------------
 // Trajectory parameters from goal rows: the sparse IRBFN's inputs, neighbour regions,
@@ -649,35 +746,45 @@ struct Grid {
 };
 
 // Rows [begin, end): xn, the sigmoid arguments of every row's m cells (2 per cell, upper edge
-// then lower, split dims in order), and each split dim's first cell.
+// then lower, split dims in order), and each split dim's first cell. bounds[j]: the cells' lower
+// bounds of split dim j and, after the last, the upper bound of the last cell (in T).
 template <typename T>
-TRAJGEN_INLINE void GridArguments(const Grid& grid, const T* goals, int64_t width, int64_t D,
-                                  int64_t begin, int64_t end, int64_t edges, T* xn, T* args,
-                                  int64_t* first) {
+TRAJGEN_INLINE void GridArguments(const Grid& grid, const std::vector<std::vector<T>>& bounds,
+                                  const T* goals, int64_t width, int64_t D, int64_t begin,
+                                  int64_t end, int64_t edges, T* xn, T* args, int64_t* first) {
   const int64_t J = static_cast<int64_t>(grid.split_dims.size());
+  T mean[kMaxInputs], scale[kMaxInputs], low[kMaxInputs], size[kMaxInputs];
+  T two_zeta[kMaxInputs], half_m[kMaxInputs], last_first[kMaxInputs];
+  for (int64_t d = 0; d < D; ++d) {
+    mean[d] = T(grid.input_mean[d]);
+    scale[d] = T(grid.input_scale[d]);
+  }
+  for (int64_t j = 0; j < J; ++j) {
+    low[j] = T(grid.region_low[j]);
+    size[j] = T(grid.region_size[j]);
+    two_zeta[j] = T(2.0 * grid.zeta[j]);
+    half_m[j] = T(0.5 * static_cast<double>(grid.neighbours[j]));
+    last_first[j] = T(grid.num_cells[j] - grid.neighbours[j]);
+  }
   T xr[kMaxInputs];
   for (int64_t row = begin; row < end; ++row) {
     for (int64_t d = 0; d < D; ++d) {
       xr[d] = goals[row * width + grid.input_columns[d]];
-      xn[row * D + d] = (xr[d] - T(grid.input_mean[d])) / T(grid.input_scale[d]);
+      xn[row * D + d] = (xr[d] - mean[d]) / scale[d];
     }
     T* a = args + row * edges;
     for (int64_t j = 0; j < J; ++j) {
-      const int64_t m = grid.neighbours[j], cells = grid.num_cells[j];
       const T v = xr[grid.split_dims[j]];
-      const T t = (v - T(grid.region_low[j])) / T(grid.region_size[j]);
-      T f = std::floor((t + T(0.5)) - T(0.5 * static_cast<double>(m)));
+      const T t = (v - low[j]) / size[j];
+      T f = std::floor((t + T(0.5)) - half_m[j]);
       f = f < T(0) ? T(0) : f;
-      f = f > T(cells - m) ? T(cells - m) : f;
+      f = f > last_first[j] ? last_first[j] : f;
       const int64_t c0 = f == f ? static_cast<int64_t>(f) : 0;  // NaN input: cell 0, NaN out
       first[row * J + j] = c0;
-      const T two_zeta = T(2.0 * grid.zeta[j]);
-      for (int64_t i = 0; i < m; ++i) {
-        const double low = grid.region_low[j] + static_cast<double>(c0 + i) * grid.region_size[j];
-        const double high = grid.region_low[j] +
-                            static_cast<double>(c0 + i + 1) * grid.region_size[j];
-        *a++ = two_zeta * (T(high) - v);
-        *a++ = two_zeta * (v - T(low));
+      const T* edge = bounds[j].data() + c0;
+      for (int64_t i = 0; i < grid.neighbours[j]; ++i) {
+        *a++ = two_zeta[j] * (edge[i + 1] - v);
+        *a++ = two_zeta[j] * (v - edge[i]);
       }
     }
   }
@@ -712,7 +819,8 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
   const int64_t outputs = static_cast<int64_t>(output_mean.size());
   const int64_t width = static_cast<int64_t>(param_sources.size());
   const size_t J = split_dims.size();
-  if (goal_width <= 0 || inputs <= 0 || inputs > kMaxInputs || outputs <= 0 ||
+  if (goal_width <= 0 || inputs <= 0 || inputs > kMaxInputs || J > size_t(kMaxInputs) ||
+      outputs <= 0 ||
       outputs > kMaxInputs ||
       centres_per_region <= 0 || J == 0 || num_cells.size() != J || neighbours.size() != J ||
       region_low.size() != J || region_size.size() != J || zeta.size() != J ||
@@ -749,7 +857,11 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
   std::vector<T> xn(rows * inputs), args(rows * edges), gamma(pairs), pair_out(pairs * outputs);
   std::vector<int64_t> first(rows * J);
   std::vector<int32_t> regions(pairs);
-  GridArguments<T>(grid, goals.typed_data(), goal_width, inputs, 0, n, edges, xn.data(),
+  std::vector<std::vector<T>> bounds(J);  // from the index, as irbfn._cell_bounds, in double
+  for (size_t j = 0; j < J; ++j)
+    for (int64_t c = 0; c <= num_cells[j]; ++c)
+      bounds[j].push_back(T(region_low[j] + static_cast<double>(c) * region_size[j]));
+  GridArguments<T>(grid, bounds, goals.typed_data(), goal_width, inputs, 0, n, edges, xn.data(),
                    args.data(), first.data());
   if constexpr (DT == ffi::F32) {
     SigmoidF32(args.data(), n * edges);
@@ -757,30 +869,29 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
     SigmoidF64(args.data(), n * edges);
   }
   // The block's pairs, row-major with the last split dim fastest: pair p's region is the row's
-  // first region plus region_offset[p], and its factor for split dim j is the product of the two
-  // sigmoids at edge_of[p * J + j] in the row's arguments.
-  std::vector<int64_t> region_offset(per_row, 0), edge_of(per_row * J);
+  // first region plus region_offset[p], and its factor for split dim j is the weight of cell
+  // cell_of[p * J + j] of that dim's m, at cell_at[j] + cell in the row's weights.
+  std::vector<int64_t> region_offset(per_row, 0), cell_of(per_row * J), cell_at(J, 0);
+  for (size_t j = 1; j < J; ++j) cell_at[j] = cell_at[j - 1] + neighbours[j - 1];
   for (int64_t p = 0; p < per_row; ++p) {
-    int64_t rest = p, at = edges;
+    int64_t rest = p;
     for (size_t j = J; j-- > 0;) {
-      const int64_t cell = rest % neighbours[j];
+      cell_of[p * J + j] = rest % neighbours[j];
       rest /= neighbours[j];
-      at -= 2 * neighbours[j];
-      region_offset[p] += cell * strides[j];
-      edge_of[p * J + j] = at + 2 * cell;
+      region_offset[p] += cell_of[p * J + j] * strides[j];
     }
   }
-  // gamma multiplied in the JAX form's order: split dims first to last.
+  // Each cell's weight (its two sigmoids' product, as _interval_weight), then gamma multiplied in
+  // the JAX form's order: 1 times the split dims' weights, first to last.
+  std::vector<T> cell_weight(edges / 2);
   for (int64_t row = 0; row < n; ++row) {
-    const T* w = args.data() + row * edges;
+    const T* sig = args.data() + row * edges;
+    for (int64_t c = 0; c < edges / 2; ++c) cell_weight[c] = sig[2 * c] * sig[2 * c + 1];
     int64_t base = 0;
     for (size_t j = 0; j < J; ++j) base += first[row * J + j] * strides[j];
     for (int64_t p = 0; p < per_row; ++p) {
       T g = T(1);
-      for (size_t j = 0; j < J; ++j) {
-        const T* edge = w + edge_of[p * J + j];
-        g = g * (edge[0] * edge[1]);
-      }
+      for (size_t j = 0; j < J; ++j) g = g * cell_weight[cell_at[j] + cell_of[p * J + j]];
       regions[row * per_row + p] = static_cast<int32_t>(base + region_offset[p]);
       gamma[row * per_row + p] = g;
     }
@@ -892,5 +1003,33 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenGoalParamsF32, GoalParamsImpl<ffi::F32>,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenGoalParamsF64, GoalParamsImpl<ffi::F64>,
                               TRAJGEN_GOAL_PARAMS_BINDING(ffi::F64));
 
+#define TRAJGEN_PLAN_CHECKS_BINDING(DT)               \
+  ffi::Ffi::Bind()                                    \
+      .Ctx<ffi::ThreadPool>()                         \
+      .Arg<ffi::Buffer<DT>>() /* params (n, 5) */     \
+      .Arg<ffi::Buffer<DT>>() /* goals (n, G >= 3) */ \
+      .Arg<ffi::Buffer<DT>>() /* limit (1,): max |kappa| feasible */ \
+      .Arg<ffi::Buffer<DT>>() /* heading_nodes (4, G) */ \
+      .Arg<ffi::Buffer<DT>>() /* node_weights (G,) */ \
+      .Arg<ffi::Buffer<DT>>() /* heading_samples (4, S) */ \
+      .Arg<ffi::Buffer<DT>>() /* curvature_samples (4, S) */ \
+      .Arg<ffi::Buffer<DT>>() /* u_samples (S,) */    \
+      .Attr<int64_t>("samples")                       \
+      .Attr<int64_t>("per_gap")                       \
+      .Attr<ffi::Span<const double>>("half_pi")       \
+      .Attr<ffi::Span<const double>>("sin_series")    \
+      .Attr<ffi::Span<const double>>("cos_series")    \
+      .Attr<ffi::Span<const double>>("curvature_basis") \
+      .Attr<double>("tolerance")                      \
+      .Ret<ffi::Buffer<DT>>()        /* states (n, S, 5) */ \
+      .Ret<ffi::Buffer<DT>>()        /* endpoint_error (n, 3) */ \
+      .Ret<ffi::Buffer<ffi::PRED>>() /* feasible (n,) */ \
+      .Ret<ffi::Buffer<ffi::PRED>>() /* converged (n,) */
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenPlanChecksF32, PlanChecksImpl<ffi::F32>,
+                              TRAJGEN_PLAN_CHECKS_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenPlanChecksF64, PlanChecksImpl<ffi::F64>,
+                              TRAJGEN_PLAN_CHECKS_BINDING(ffi::F64));
+
 // A C symbol that the Python side reads to check it loaded this file's library.
-extern "C" int trajgen_native_abi() { return 3; }
+extern "C" int trajgen_native_abi() { return 4; }

@@ -286,6 +286,7 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
         "run_bucket": (lambda g: planner.run_bucket(g, plain), 1),
         "generate": (lambda g: planner.generate(g, num_samples=NUM_SAMPLES), 1),
         "params_only": (lambda g: planner.run_bucket(g, Variant(num_samples=0)), 1),
+        "one_goal": (lambda g: planner.run_bucket(g[:1], plain), 1),  # section 5's executions
         "jax_run_bucket": (lambda g: reference.run_bucket(g, plain), 1),
         # numpy in, as run_bucket passes it (jnp.asarray first would add ~0.15 ms)
         "network_only": (lambda g: blocking(net_fn, serving, g), 1),
@@ -527,6 +528,8 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
                      f"{x['batches']:,} batches, mean {x['mean_batch_rows']:.1f} rows and "
                      f"{x['batch_ms']:.2f} ms device time each; device busy "
                      f"{100 * x['device_busy']:.0f} % of the wall time", "", ""))
+    rows.append(("   one 1-goal call alone (`run_bucket`, 1-row bucket, outside the engine)",
+                 timing_cell(r["one_goal"]), "", ""))
     ratios = e["round_ratios"]
     rows.append(("   throughput ratio batched / max_batch_rows=1",
                  f"{b['goals_per_s'] / s['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
@@ -572,6 +575,12 @@ def reading(r: dict, e: dict) -> str:
         + ("; the per-request Python path on the event loop (validation, submit, futures, "
            "metrics), not the device, bounds the batched throughput."
            if b["device_busy"] < 0.5 else "."),
+        f"- With max_batch_rows=1 each 1-goal request is an execution of its own: "
+        f"{e['single']['batch_ms']:.2f} ms of device time in the engine, against "
+        f"{ms(r['one_goal']['median_s'])} for the same call alone (the event loop and the "
+        "device thread share the GIL and the 2 cores). The ratio is the cost of such an "
+        "execution over the batched path's cost per request: the cheaper a one-row execution, "
+        "the less batching gains.",
     ]
     return "\n".join(lines)
 

@@ -226,9 +226,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     import json
 
     from trajgen.engine.benchmark import planner_throughput
-    from trajgen.engine.planner import Planner, Variant
+    from trajgen.engine.planner import Planner, Variant, set_cpu_async_dispatch
     from trajgen.offline.evaluate import set_p
 
+    set_cpu_async_dispatch()  # as `trajgen serve` runs by default
     planner = Planner.load(args.model)
     variant = Variant(num_samples=args.num_samples, jacobians=args.jacobians,
                       refine_steps=args.refine_steps)

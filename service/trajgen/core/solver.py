@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import enum
 import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -33,6 +34,8 @@ from trajgen.limits import (
 )
 
 Array = jax.Array
+# params (5,) -> (endpoint (3,), d endpoint / d params (3, 5)), as spiral.endpoint_and_jacobian
+EndpointFn = Callable[[Array], tuple[Array, Array]]
 
 
 class Status(enum.IntEnum):
@@ -224,10 +227,19 @@ def endpoint_residual(goal: Array, z: Array, *, panels: int = spiral.ENDPOINT_PA
 
 
 def residual_and_jacobian(
-    goal: Array, z: Array, *, panels: int = spiral.ENDPOINT_PANELS
+    goal: Array, z: Array, *, panels: int = spiral.ENDPOINT_PANELS,
+    endpoint_and_jacobian: EndpointFn | None = None,
 ) -> tuple[Array, Array]:
-    """`endpoint_residual` and its `(3, 3)` Jacobian with respect to z = (kappa1, kappa2, sf)."""
-    pose, jac = spiral.endpoint_and_jacobian(params_from(goal, z), panels=panels)
+    """`endpoint_residual` and its `(3, 3)` Jacobian with respect to z = (kappa1, kappa2, sf).
+
+    endpoint_and_jacobian: `params (5,) -> (pose (3,), d pose / d params (3, 5))`; default
+    `spiral.endpoint_and_jacobian` with `panels` panels.
+    """
+    params = params_from(goal, z)
+    if endpoint_and_jacobian is None:
+        pose, jac = spiral.endpoint_and_jacobian(params, panels=panels)
+    else:
+        pose, jac = endpoint_and_jacobian(params)
     return pose - goal[:3], jac[:, jnp.array([1, 2, 4])]
 
 
@@ -264,17 +276,20 @@ def _length_ok(goal: Array, sf: Array) -> Array:
     return (sf > 0) & (sf <= MAX_LENGTH_RATIO * straight_distance(goal))
 
 
-def newton_step(goal: Array, state: _NewtonState, *, panels: int) -> _NewtonState:
+def newton_step(goal: Array, state: _NewtonState, *, panels: int,
+                endpoint_and_jacobian: EndpointFn | None = None) -> _NewtonState:
     """One damped Newton iteration: try z + scale * step, keep it if |r|^2 drops enough.
 
     Args:
-      goal: `(5,)`; state: the iterate; panels: static quadrature panels.
+      goal: `(5,)`; state: the iterate; panels: static quadrature panels;
+      endpoint_and_jacobian: as in `residual_and_jacobian`.
     Returns:
       The next state (status _RUNNING, STALLED or SINGULAR; iterations + 1).
     """
     step, ok = solve_3x3(state.jacobian, -state.residual)
     trial = state.z + state.step_scale * step
-    trial_res, trial_jac = residual_and_jacobian(goal, trial, panels=panels)
+    trial_res, trial_jac = residual_and_jacobian(goal, trial, panels=panels,
+                                                 endpoint_and_jacobian=endpoint_and_jacobian)
     merit0 = state.residual @ state.residual
     accept = (
         ok
@@ -327,24 +342,33 @@ def newton_solve(
     return jax.lax.while_loop(running, body, state._replace(status=status0.astype(jnp.int32)))
 
 
-def _start_state(goal: Array, z0: Array, step_scale0: Array, *, panels: int) -> _NewtonState:
+def _start_state(goal: Array, z0: Array, step_scale0: Array, *, panels: int,
+                 endpoint_and_jacobian: EndpointFn | None = None) -> _NewtonState:
     """The iteration's state at z0 (status _RUNNING, no iterations yet)."""
-    residual, jac = residual_and_jacobian(goal, z0, panels=panels)
+    residual, jac = residual_and_jacobian(goal, z0, panels=panels,
+                                          endpoint_and_jacobian=endpoint_and_jacobian)
     return _NewtonState(z0, residual, jac, step_scale0, jnp.asarray(_RUNNING, jnp.int32),
                         jnp.zeros((), jnp.int32))
 
 
-def newton_refine(goal: Array, z0: Array, steps: int) -> Array:
+def newton_refine(goal: Array, z0: Array, steps: int, *,
+                  endpoint_and_jacobian: EndpointFn | None = None) -> Array:
     """`steps` damped Newton iterations from z0, unrolled (differentiable, for refinement in jit).
 
     Args:
       goal: `(5,)`; z0: `(3,)`; steps: static count.
+      endpoint_and_jacobian: the endpoint and its Jacobian (`residual_and_jacobian`); the default
+        is differentiable, another need not be (the planner passes its native kernel's when it
+        does not differentiate).
     Returns:
       `(3,)` z after the steps (an iteration that cannot improve leaves z as it is).
     """
-    state = _start_state(goal, z0, jnp.ones((), z0.dtype), panels=spiral.ENDPOINT_PANELS)
+    panels = spiral.ENDPOINT_PANELS
+    state = _start_state(goal, z0, jnp.ones((), z0.dtype), panels=panels,
+                         endpoint_and_jacobian=endpoint_and_jacobian)
     for _ in range(steps):
-        state = newton_step(goal, state, panels=spiral.ENDPOINT_PANELS)
+        state = newton_step(goal, state, panels=panels,
+                            endpoint_and_jacobian=endpoint_and_jacobian)
     return state.z
 
 

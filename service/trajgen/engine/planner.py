@@ -144,9 +144,20 @@ class Plan(NamedTuple):
     jacobian_controls: np.ndarray | None = None
 
 
+def _native_endpoint_and_jacobian(params: Array) -> tuple[Array, Array]:
+    """`spiral.endpoint_and_jacobian` from the native sampler (its 2-state quadrature; values
+    only, not differentiable): params `(5,)` -> endpoint `(3,)`, jacobian `(3, 5)`."""
+    states, jac = native.sample_states_and_jacobian(params, 2)
+    return states[-1, 1:4], jac[-1, :3]
+
+
 def _goal_params(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Variant,
-                 goal: Array) -> Array:
-    """One goal `(5,)` -> params `(5,)`: the network, then the variant's Newton refinement."""
+                 goal: Array, *, differentiable: bool = True) -> Array:
+    """One goal `(5,)` -> params `(5,)`: the network, then the variant's Newton refinement.
+
+    differentiable=False lets the refinement evaluate the endpoint with the native kernel (when
+    the weights are native), which has no derivatives of its own.
+    """
     params = predict_params(config, weights, goal[None])[0]
     if variant.refine_steps:
         # Beyond the region grid the network's output is no start: use the solver's own guess.
@@ -154,8 +165,11 @@ def _goal_params(config: irbfn.IRBFNConfig, weights: irbfn.Params, variant: Vari
         # so the start, and the derivatives, do not jump when kappa_f leaves 0.)
         start = jnp.where(network_covers(config, goal[None])[0], params,
                           solver.params_from(goal, solver.initial_guess(goal)))
-        params = solver.params_from(goal, solver.newton_refine(goal, start[jnp.array([1, 2, 4])],
-                                                               variant.refine_steps))
+        endpoint = (None if differentiable or not uses_native(weights)
+                    else _native_endpoint_and_jacobian)
+        params = solver.params_from(goal, solver.newton_refine(
+            goal, start[jnp.array([1, 2, 4])], variant.refine_steps,
+            endpoint_and_jacobian=endpoint))
     return params
 
 
@@ -282,7 +296,7 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
             out["jacobian_params"] = jacobian_params
             out["jacobian_states"] = chain_jacobians(by_params, jacobian_params)
         else:
-            params = jax.vmap(params_of)(goals)
+            params = jax.vmap(functools.partial(params_of, differentiable=False))(goals)
         if uses_native(weights) and not variant.jacobians:
             # The states and checks from one kernel call: on the CPU every XLA operation is a
             # step of its own, and the four checks cost more than the kernel's work for them.

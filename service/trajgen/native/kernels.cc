@@ -942,10 +942,8 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
       .Attr<double>("skip_below")                     \
       .Ret<ffi::Buffer<DT>>() /* out (n, P, O) */
 
-#define TRAJGEN_SPIRAL_BINDING(DT)                    \
-  ffi::Ffi::Bind()                                    \
-      .Ctx<ffi::ThreadPool>()                         \
-      .Arg<ffi::Buffer<DT>>() /* params (n, 5) */     \
+// The sampler's tables and attributes, after its params (and the plan checks' goals and limit).
+#define TRAJGEN_SPIRAL_TABLES(DT)                     \
       .Arg<ffi::Buffer<DT>>() /* heading_nodes (4, G) */ \
       .Arg<ffi::Buffer<DT>>() /* node_weights (G,) */ \
       .Arg<ffi::Buffer<DT>>() /* heading_samples (4, S) */ \
@@ -955,7 +953,13 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
       .Attr<int64_t>("per_gap")                       \
       .Attr<ffi::Span<const double>>("half_pi")       \
       .Attr<ffi::Span<const double>>("sin_series")    \
-      .Attr<ffi::Span<const double>>("cos_series")    \
+      .Attr<ffi::Span<const double>>("cos_series")
+
+#define TRAJGEN_SPIRAL_BINDING(DT)                    \
+  ffi::Ffi::Bind()                                    \
+      .Ctx<ffi::ThreadPool>()                         \
+      .Arg<ffi::Buffer<DT>>() /* params (n, 5) */     \
+      TRAJGEN_SPIRAL_TABLES(DT)                       \
       .Ret<ffi::Buffer<DT>>() /* states (n, S, 5) */
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenIrbfnF32, NetValue<ffi::F32>, TRAJGEN_NET_BINDING(ffi::F32));
@@ -1009,16 +1013,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenGoalParamsF64, GoalParamsImpl<ffi::F64>,
       .Arg<ffi::Buffer<DT>>() /* params (n, 5) */     \
       .Arg<ffi::Buffer<DT>>() /* goals (n, G >= 3) */ \
       .Arg<ffi::Buffer<DT>>() /* limit (1,): max |kappa| feasible */ \
-      .Arg<ffi::Buffer<DT>>() /* heading_nodes (4, G) */ \
-      .Arg<ffi::Buffer<DT>>() /* node_weights (G,) */ \
-      .Arg<ffi::Buffer<DT>>() /* heading_samples (4, S) */ \
-      .Arg<ffi::Buffer<DT>>() /* curvature_samples (4, S) */ \
-      .Arg<ffi::Buffer<DT>>() /* u_samples (S,) */    \
-      .Attr<int64_t>("samples")                       \
-      .Attr<int64_t>("per_gap")                       \
-      .Attr<ffi::Span<const double>>("half_pi")       \
-      .Attr<ffi::Span<const double>>("sin_series")    \
-      .Attr<ffi::Span<const double>>("cos_series")    \
+      TRAJGEN_SPIRAL_TABLES(DT)                       \
       .Attr<ffi::Span<const double>>("curvature_basis") \
       .Attr<double>("tolerance")                      \
       .Ret<ffi::Buffer<DT>>()        /* states (n, S, 5) */ \

@@ -3,7 +3,8 @@
 // XLA:CPU lowers the two hot parts of the serving path poorly: the sparse IRBFN gathers every
 // neighbour region's tables into new arrays before it uses them, and the sampled states need a
 // cumulative sum, which becomes a reduce-window, over a short axis. Both are simple loops here;
-// the network also as one call from goal rows to trajectory parameters (GoalParamsImpl).
+// the network also as one call from goal rows to trajectory parameters (GoalParamsImpl), and
+// the sampler also with a plan's endpoint error and flags (PlanChecksImpl).
 // The pure-JAX functions (trajgen.model.irbfn.apply_sparse, trajgen.core.spiral.sample_states)
 // stay the reference; tests/native compares the two, values and Jacobians.
 //

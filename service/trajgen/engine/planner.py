@@ -281,6 +281,7 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
         states_of = states_fn(weights)
 
         out: dict[str, Array] = {}
+        checks = None  # (endpoint_error, feasible, converged) where a kernel computed them
         if variant.jacobians:
             # Chain rule through the params: d states/d goal = d states/d params . d params/d goal,
             # each factor by forward mode with its primal, cheaper than differentiating the
@@ -297,18 +298,20 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
             out["jacobian_states"] = chain_jacobians(by_params, jacobian_params)
         else:
             params = jax.vmap(functools.partial(params_of, differentiable=False))(goals)
-        if uses_native(weights) and not variant.jacobians:
-            # The states and checks from one kernel call: on the CPU every XLA operation is a
-            # step of its own, and the four checks cost more than the kernel's work for them.
-            states, endpoint_error, feasible, converged = native.plan_checks(
-                params, goals, spiral.curvature_limit(variant.vehicle, params.dtype),
-                num_states, SERVING_TOLERANCE)
-        else:
-            if not variant.jacobians:
+            if uses_native(weights):
+                # The states and checks from one kernel call: on the CPU every XLA operation is
+                # a step of its own, and the four checks cost more than the kernel's work.
+                states, *checks = native.plan_checks(
+                    params, goals, spiral.curvature_limit(variant.vehicle, params.dtype),
+                    num_states, SERVING_TOLERANCE)
+            else:
                 states = states_of(params, num_states)
+        if checks is None:
             endpoint_error = jnp.abs(states[:, -1, 1:4] - goals[:, :3])
-            feasible = jax.vmap(lambda p: spiral.is_feasible(p, variant.vehicle))(params)
-            converged = jnp.max(endpoint_error, axis=1) <= SERVING_TOLERANCE
+            checks = (endpoint_error,
+                      jax.vmap(lambda p: spiral.is_feasible(p, variant.vehicle))(params),
+                      jnp.max(endpoint_error, axis=1) <= SERVING_TOLERANCE)
+        endpoint_error, feasible, converged = checks
         out.update({
             "params": params,
             "states": states[:, : variant.num_samples],

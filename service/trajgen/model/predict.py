@@ -97,10 +97,7 @@ def native_params(config: irbfn.IRBFNConfig, tables: native.NetTables, goals: Ar
 def _native_params_jvp(config, primals, tangents):
     tables, goals = primals
     d_tables, d_goals = tangents
-    if any(not isinstance(t, SymbolicZero) for t in jax.tree.leaves(
-            d_tables, is_leaf=lambda t: isinstance(t, SymbolicZero))):
-        raise NotImplementedError("the native network differentiates with respect to the goals "
-                                  "only; train with irbfn.apply_sparse")
+    native.require_zero_tangents(d_tables, "goals")  # train with irbfn.apply_sparse
     if isinstance(d_goals, SymbolicZero):
         out = _composed_params(config, tables, goals)
         return out, jnp.zeros_like(out)

@@ -117,8 +117,11 @@ def _call(target: str, results: list[jax.ShapeDtypeStruct], *args, **attrs):
     return fn(*args, **attrs)
 
 
-def _require_zero_tangents(tangents, what: str) -> None:
-    if any(not isinstance(t, SymbolicZero) for t in tangents):
+def require_zero_tangents(tangents: Any, what: str) -> None:
+    """Raise NotImplementedError unless every leaf of the tangent tree `tangents` (of the tables)
+    is a symbolic zero: the kernels differentiate with respect to `what` only."""
+    leaves = jax.tree.leaves(tangents, is_leaf=lambda t: isinstance(t, SymbolicZero))
+    if any(not isinstance(t, SymbolicZero) for t in leaves):
         raise NotImplementedError(f"trajgen.native differentiates with respect to the {what} "
                                   "only; use the pure-JAX function to differentiate the rest")
 
@@ -210,8 +213,7 @@ def region_outputs(xn: Array, regions: Array, gamma: Array, tables: NetTables) -
 def _region_outputs_jvp(primals, tangents):
     xn, regions, gamma, tables = primals
     d_xn, _, _, d_tables = tangents
-    _require_zero_tangents(jax.tree.leaves(d_tables, is_leaf=lambda t: isinstance(t, SymbolicZero)),
-                           "inputs of the network")
+    require_zero_tangents(d_tables, "inputs of the network")
     out, jac = _net(True, xn, regions, gamma, tables)
     if isinstance(d_xn, SymbolicZero):
         return out, jnp.zeros_like(out)
@@ -374,5 +376,5 @@ def plan_checks(params: Array, goals: Array, limit: Array, num_samples: int,
 
 
 __all__ = ["NetLayout", "NetTables", "available", "goal_params", "library_path", "net_tables",
-           "plan_checks", "region_outputs", "sample_states", "sample_states_and_jacobian",
-           "unavailable_reason"]
+           "plan_checks", "region_outputs", "require_zero_tangents", "sample_states",
+           "sample_states_and_jacobian", "unavailable_reason"]

@@ -24,7 +24,7 @@ per round, and the first of those, "cold" after other work, is reported beside t
      of both (`bench_solver.true_endpoint_error`: 256-node Gauss-Legendre in float64).
   4. jacobians=True (100 states) against the plain call.
   5. The Engine: 64 concurrent asyncio callers sending 1-goal requests, batched vs
-     max_batch_rows=1.
+     max_batch_rows=1, with the default thread placement and with colocate_threads=True.
   6. Peak RSS and cold start-up time (load + warm-up of every bucket) in a fresh subprocess.
 
 Per-call figures are the median of the warm calls ("Hz" = 1 / median); the best call and the
@@ -321,12 +321,15 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
 
 
 def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
-    """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1.
+    """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1, each with the
+    engine's threads placed as by default and colocated on one CPU (`colocate_threads`).
 
-    Both engines run on one event loop and take turns: `engine_rounds` rounds, each a batched
-    round (`requests` per caller) and then a max_batch_rows=1 round (`single_requests` per
-    caller, sized to last about as long), so both see the same machine. goals/s is the median
-    round's; latencies are pooled over the rounds.
+    All four engines take turns on one event loop: `engine_rounds` rounds, each running, for
+    each placement, a batched round (`requests` per caller) and then a max_batch_rows=1 round
+    (`single_requests` per caller, sized to last about as long), so all see the same machine.
+    The engines of a placement are started for their turn (the pin is the loop thread's, so the
+    two placements cannot run at once) and warmed by 2 untimed requests per caller. goals/s is
+    the median round's; latencies are pooled over the rounds.
     """
     from trajgen.engine.batcher import BatcherConfig
     from trajgen.engine.engine import Engine
@@ -339,14 +342,12 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
                                         max_delay_s=ENGINE_MAX_DELAY_S),
                "single": BatcherConfig(max_batch_rows=1, max_delay_s=ENGINE_MAX_DELAY_S)}
     per_caller = {"batched": reps["requests"], "single": reps["single_requests"]}
+    placements = {"": False, " colocated": True}  # name suffix -> colocate_threads
 
     async def rounds() -> dict:
-        engines = {name: Engine(planner, config, warmup_variants=(variant,))
-                   for name, config in configs.items()}
-        for engine in engines.values():
-            await engine.start()
-        figures = {name: {"rates": [], "latencies": [], "errors": 0, "batch_rows": [],
-                          "compute_ms": [], "batches": 0, "wall_s": 0.0} for name in engines}
+        figures = {name + suffix: {"rates": [], "latencies": [], "errors": 0, "batch_rows": [],
+                                   "compute_ms": [], "batches": 0, "wall_s": 0.0}
+                   for suffix in placements for name in configs}
 
         async def caller(engine: Engine, c: int, count: int, into: dict | None) -> None:
             for i in range(count):
@@ -363,24 +364,29 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
                     into["batch_rows"].append(timing.batch_rows)
                     into["compute_ms"].append(timing.compute_ms)
 
-        try:
-            for engine in engines.values():  # warm-up, untimed
-                await asyncio.gather(*(caller(engine, c, 2, None) for c in range(CALLERS)))
-            for _ in range(reps["engine_rounds"]):
-                for name, engine in engines.items():
-                    f = figures[name]
-                    batches_before = engine.batcher.stats().batches
-                    done_before = len(f["latencies"])
-                    t0 = time.perf_counter()
-                    await asyncio.gather(*(caller(engine, c, per_caller[name], f)
-                                           for c in range(CALLERS)))
-                    wall = time.perf_counter() - t0
-                    f["rates"].append((len(f["latencies"]) - done_before) / wall)
-                    f["batches"] += engine.batcher.stats().batches - batches_before
-                    f["wall_s"] += wall
-        finally:
-            for engine in engines.values():
-                await engine.stop()
+        for _ in range(reps["engine_rounds"]):
+            for suffix, colocate in placements.items():
+                engines = {name: Engine(planner, config, warmup_variants=(variant,),
+                                        colocate_threads=colocate)
+                           for name, config in configs.items()}
+                for engine in engines.values():
+                    await engine.start()
+                try:
+                    for name, engine in engines.items():
+                        f = figures[name + suffix]
+                        await asyncio.gather(*(caller(engine, c, 2, None) for c in range(CALLERS)))
+                        batches_before = engine.batcher.stats().batches
+                        done_before = len(f["latencies"])
+                        t0 = time.perf_counter()
+                        await asyncio.gather(*(caller(engine, c, per_caller[name], f)
+                                               for c in range(CALLERS)))
+                        wall = time.perf_counter() - t0
+                        f["rates"].append((len(f["latencies"]) - done_before) / wall)
+                        f["batches"] += engine.batcher.stats().batches - batches_before
+                        f["wall_s"] += wall
+                finally:
+                    for engine in engines.values():
+                        await engine.stop()
         return figures
 
     out = {}
@@ -397,7 +403,9 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
             # (batches are all about the same size).
             "batch_ms": float(np.mean(f["compute_ms"])),
             "device_busy": f["batches"] * float(np.mean(f["compute_ms"])) / 1e3 / f["wall_s"]}
-    out["round_ratios"] = [b / s for b, s in zip(out["batched"]["rates"], out["single"]["rates"])]
+    for suffix in placements:
+        out["round_ratios" + suffix] = [b / s for b, s in zip(out["batched" + suffix]["rates"],
+                                                               out["single" + suffix]["rates"])]
     return out
 
 
@@ -519,10 +527,14 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
          verdict(jacobian_cost <= TARGET_JACOBIAN_COST)),
     ]
     b, s = e["batched"], e["single"]
-    for name, x, label in (("batched", b, f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}"),
-                           ("single", s, "max_batch_rows=1")):
+    for key, label in (("batched", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}"),
+                       ("single", "max_batch_rows=1"),
+                       ("batched colocated", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}, "
+                                            "colocate_threads=True"),
+                       ("single colocated", "max_batch_rows=1, colocate_threads=True")):
+        x = e[key]
         rows.append((f"5. Engine, {CALLERS} callers x 1-goal requests, {label}"
-                     if name == "batched" else f"   Engine, same load, {label}",
+                     if key == "batched" else f"   Engine, same load, {label}",
                      f"{x['goals_per_s']:,.0f} goals/s; p50 {x['p50_ms']:.2f} ms, p99 "
                      f"{x['p99_ms']:.2f} ms; {x['requests']:,} requests, {x['errors']} errors; "
                      f"{x['batches']:,} batches, mean {x['mean_batch_rows']:.1f} rows and "
@@ -531,10 +543,17 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
     rows.append(("   one 1-goal call alone (`run_bucket`, 1-row bucket, outside the engine)",
                  timing_cell(r["one_goal"]), "", ""))
     ratios = e["round_ratios"]
-    rows.append(("   throughput ratio batched / max_batch_rows=1",
+    rows.append(("   throughput ratio batched / max_batch_rows=1 (default placement)",
                  f"{b['goals_per_s'] / s['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
                  f"{max(ratios):.1f}x)", f">= {TARGET_BATCHING:.0f}x",
                  verdict(b["goals_per_s"] / s["goals_per_s"] >= TARGET_BATCHING)))
+    bc, sc, ratios = e["batched colocated"], e["single colocated"], e["round_ratios colocated"]
+    rows.append(("   the same ratio, colocated",
+                 f"{bc['goals_per_s'] / sc['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
+                 f"{max(ratios):.1f}x)", "", ""))
+    rows.append(("   colocated / default placement",
+                 f"batched {bc['goals_per_s'] / b['goals_per_s']:.2f}x, max_batch_rows=1 "
+                 f"{sc['goals_per_s'] / s['goals_per_s']:.2f}x", "", ""))
     rows += [
         ("6. cold start (fresh process): `Planner.load()` + warm-up of every bucket "
          f"{tuple(cold['buckets'])}",
@@ -581,6 +600,11 @@ def reading(r: dict, e: dict) -> str:
         "device thread share the GIL and the 2 cores). The ratio is the cost of such an "
         "execution over the batched path's cost per request: the cheaper a one-row execution, "
         "the less batching gains.",
+        f"- With the loop and device threads on one CPU (colocate_threads=True) a 1-goal "
+        f"execution takes {e['single colocated']['batch_ms']:.2f} ms in the engine: most of the "
+        "difference is the handoff between CPUs (an idle CPU woken for each request runs cold). "
+        "Both engines gain from colocation, the unbatched one most, so its batching ratio is "
+        "lower.",
     ]
     return "\n".join(lines)
 
@@ -679,9 +703,11 @@ docstring gives the method).
   {max(reps['solve'], 10)} noisy copies (refine_steps=k: {', '.join(
       f"{kk}: max {v['error_max']:.1e}" for kk, v in r['refine'].items())}).
 - Engine: {CALLERS} asyncio tasks, each sending sequential 1-goal requests
-  (Variant(num_samples={NUM_SAMPLES})), all at once, after an untimed round of 2 each. Both
-  engines run on one event loop and take turns: {reps['engine_rounds']} rounds, each
-  {reps['requests']} requests per caller batched, then {reps['single_requests']} per caller with
+  (Variant(num_samples={NUM_SAMPLES})), all at once, after an untimed round of 2 each. The
+  engines run on one event loop and take turns: {reps['engine_rounds']} rounds, each, first with
+  the default thread placement and then with colocate_threads=True (the loop and device threads
+  pinned to one CPU; each placement's engines are started for its turn), {reps['requests']}
+  requests per caller batched, then {reps['single_requests']} per caller with
   max_batch_rows=1; goals/s is the median round's (over the round's wall time); latency per
   request as the caller sees it, over all rounds.
   BatcherConfig(max_batch_rows={ENGINE_MAX_BATCH_ROWS} or 1, max_delay_s={ENGINE_MAX_DELAY_S}),

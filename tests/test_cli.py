@@ -75,6 +75,19 @@ def test_serve_takes_the_cpu_dispatch_mode_from_flag_or_environment(monkeypatch)
                     ).cpu_async_dispatch is False
 
 
+def test_serve_takes_thread_colocation_from_flag_or_environment(monkeypatch):
+    from trajgen.cli import _serve_overrides, build_parser
+    from trajgen.config import Settings
+
+    parse = build_parser().parse_args
+    assert Settings(**_serve_overrides(parse(["serve"]))).colocate_threads is False
+    assert Settings(**_serve_overrides(parse(["serve", "--colocate-threads"]))).colocate_threads
+    monkeypatch.setenv("TRAJGEN_COLOCATE_THREADS", "true")
+    assert Settings(**_serve_overrides(parse(["serve"]))).colocate_threads is True
+    assert Settings(**_serve_overrides(parse(["serve", "--no-colocate-threads"]))
+                    ).colocate_threads is False
+
+
 def test_the_cpu_dispatch_mode_takes_effect_only_before_jax_starts():
     # In a fresh process: set before the backend starts, it holds; once the backend runs, a
     # request for the other mode changes nothing and says so.

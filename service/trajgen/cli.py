@@ -150,7 +150,8 @@ def _serve_overrides(args: argparse.Namespace) -> dict:
     out: dict = {}
     for flag, key in (("host", "host"), ("model", "model"), ("drain_grace_s", "drain_grace_s"),
                       ("compile_cache_dir", "compile_cache_dir"), ("kernels", "kernels"),
-                      ("cpu_async_dispatch", "cpu_async_dispatch")):
+                      ("cpu_async_dispatch", "cpu_async_dispatch"),
+                      ("colocate_threads", "colocate_threads")):
         if getattr(args, flag) is not None:
             out[key] = getattr(args, flag)
     groups = {"http": {"port": args.http_port, "cors_origins": args.cors_origin},
@@ -294,6 +295,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu-async-dispatch", action=argparse.BooleanOptionalAction, default=None,
                    help="JAX's asynchronous dispatch on the CPU backend (default off: a planner "
                         "call runs on the thread that makes it)")
+    p.add_argument("--colocate-threads", action=argparse.BooleanOptionalAction, default=None,
+                   help="pin the event loop and the batcher's device thread to one CPU (Linux; "
+                        "default off): faster for small requests where the process has its CPUs "
+                        "to itself")
     p.add_argument("--cors-origin", action="append", metavar="ORIGIN",
                    help="allow this origin (repeatable; default: CORS off)")
     p.set_defaults(run=_cmd_serve)

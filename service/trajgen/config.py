@@ -67,6 +67,9 @@ class Settings(BaseSettings):
     cpu_async_dispatch: bool = Field(
         limits.DEFAULT_CPU_ASYNC_DISPATCH,
         description="JAX's asynchronous dispatch on the CPU backend (limits.py says why off)")
+    colocate_threads: bool = Field(
+        limits.DEFAULT_COLOCATE_THREADS,
+        description="pin the event loop and the device thread to one CPU (limits.py says why)")
     http: HttpSettings = Field(default_factory=HttpSettings)
     grpc: GrpcSettings = Field(default_factory=GrpcSettings)
     batcher: BatcherSettings = Field(default_factory=BatcherSettings)

@@ -58,6 +58,11 @@ DEFAULT_KERNELS = "auto"
 # call runs on the thread that makes it. The planner waits for every result anyway, and a handoff
 # to JAX's worker thread and back cost about 0.1 ms a call here (docs/benchmarks.md).
 DEFAULT_CPU_ASYNC_DISPATCH = False
+# Whether the engine pins its event-loop thread and its device thread to one CPU. Faster for small
+# requests (trajgen.engine.affinity says why; docs/benchmarks.md measures both ways), but a pin
+# does not move when other work comes to its CPU: turn it on where the process has its CPUs to
+# itself (a dedicated machine, a Kubernetes pod with exclusive CPUs).
+DEFAULT_COLOCATE_THREADS = False
 # Compiled planner variants kept at once (each holds one executable per bucket); the least
 # recently used one beyond this is dropped and compiles again on its next use.
 MAX_COMPILED_VARIANTS = 32

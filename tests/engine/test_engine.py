@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 
 import numpy as np
 import pytest
@@ -141,3 +142,36 @@ def test_compiled_variants_are_bounded_least_recently_used_first(planner, monkey
     small.warmup([c])  # evicts b
     assert small.is_warm(a) and small.is_warm(c) and not small.is_warm(b)
     assert len(small._fns) == 2
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="thread affinity is Linux-only")
+@pytest.mark.timeout(120)
+def test_colocated_threads_share_one_cpu_and_answer_the_same(planner):
+    goals = _goals(24, 3)
+    everywhere = frozenset(os.sched_getaffinity(0))
+
+    async def scenario(colocate: bool):
+        engine = Engine(planner, BatcherConfig(max_delay_s=0.002), warmup_variants=(VARIANT,),
+                        colocate_threads=colocate)
+        await engine.start()
+        try:
+            loop_cpus = frozenset(os.sched_getaffinity(0))
+            device_cpus = frozenset(os.sched_getaffinity(engine.batcher._thread.native_id))
+            # a worker thread (VJP, optimisation) made by the pinned loop thread runs anywhere
+            worker_cpus = await engine._on_worker("probe", 10.0,
+                                                  lambda: frozenset(os.sched_getaffinity(0)))
+            answers = await asyncio.gather(*(engine.generate(goals[i:i + 1], VARIANT)
+                                             for i in range(len(goals))))
+        finally:
+            await engine.stop()
+        return loop_cpus, device_cpus, worker_cpus, answers
+
+    loop_cpus, device_cpus, worker_cpus, pinned = asyncio.run(scenario(True))
+    assert len(loop_cpus) == 1 and device_cpus == loop_cpus and loop_cpus <= everywhere
+    assert worker_cpus == everywhere
+    assert frozenset(os.sched_getaffinity(0)) == everywhere  # stop gave the loop thread back
+    loop_cpus, device_cpus, _, free = asyncio.run(scenario(False))
+    assert loop_cpus == device_cpus == everywhere
+    for (a, _), (b, _) in zip(pinned, free):
+        np.testing.assert_array_equal(a.params, b.params)
+        np.testing.assert_array_equal(a.states, b.states)

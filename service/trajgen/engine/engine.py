@@ -12,12 +12,13 @@ import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from trajgen.core.solver import as_goal_array
+from trajgen.engine.affinity import PROCESS_CPUS, hold_one_cpu, pin_thread, release_cpu
 from trajgen.engine.batcher import Batcher, BatcherConfig, BatchOutput, Priority
 from trajgen.engine.controls import widen
 from trajgen.engine.optimize import CostSpec, OptimizeResult, optimize_goals
 from trajgen.engine.planner import Plan, Planner, Variant
 from trajgen.errors import DeadlineExceeded, InvalidRequest, NotReady, TrajgenError
-from trajgen.limits import DEFAULT_OPTIMIZE_TIME_MS
+from trajgen.limits import DEFAULT_COLOCATE_THREADS, DEFAULT_OPTIMIZE_TIME_MS
 
 # Histogram buckets from 50 microseconds to 5 seconds: planning work is sub-millisecond per row.
 LATENCY_BUCKETS_S = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25,
@@ -65,14 +66,27 @@ class EngineMetrics:
 
 
 class Engine:
-    """Planner + batcher + metrics; `generate` is the one call a transport makes."""
+    """Planner + batcher + metrics; `generate` is the one call a transport makes.
+
+    Args:
+      planner: the loaded model.
+      config: the batcher's limits.
+      warmup_variants: compiled for every bucket by `start`.
+      metrics: where to count (default: a registry of its own).
+      colocate_threads: `start` pins the event-loop thread (the one it runs on) and the device
+        thread to one CPU (`affinity`), and `stop` gives the loop thread its CPUs back; the
+        engine's worker threads (compilation, VJP, optimisation) keep every CPU.
+    """
 
     def __init__(self, planner: Planner, config: BatcherConfig = BatcherConfig(), *,
                  warmup_variants: tuple[Variant, ...] = (Variant(),),
-                 metrics: EngineMetrics | None = None) -> None:
+                 metrics: EngineMetrics | None = None,
+                 colocate_threads: bool = DEFAULT_COLOCATE_THREADS) -> None:
         self.planner = planner
         self.config = config
         self.warmup_variants = warmup_variants
+        self.colocate_threads = colocate_threads
+        self._loop_cpu: frozenset[int] | None = None  # while the loop thread is pinned: its CPU
         self.metrics = metrics or EngineMetrics()
         self.batcher = Batcher(self._run_batch, config)
         self.metrics.queue_rows.set_function(lambda: self.batcher.queued_rows)
@@ -98,9 +112,17 @@ class Engine:
         t0 = time.perf_counter()
         self.planner.warmup(list(self.warmup_variants))
         self.metrics.compile_seconds.set(time.perf_counter() - t0)
+        if self.colocate_threads and self._loop_cpu is None:
+            self._loop_cpu = hold_one_cpu()  # before the batcher starts: its thread inherits it
         await self.batcher.start()
         self.ready = True
         self.metrics.ready.set(1)
+
+    def _unpin_worker(self) -> None:
+        """On a worker thread: run on the process's CPUs (a thread created by the pinned loop
+        thread inherits its one CPU)."""
+        if self._loop_cpu is not None:
+            pin_thread(PROCESS_CPUS)
 
     async def stop(self, *, grace_s: float = 5.0) -> None:
         """Stop admitting, finish what is queued (up to grace_s), then stop."""
@@ -108,9 +130,13 @@ class Engine:
         self.metrics.ready.set(0)
         await self.batcher.stop(grace_s=grace_s)
         self._compiler.shutdown(wait=False, cancel_futures=True)
+        if self._loop_cpu is not None:
+            release_cpu()
+            self._loop_cpu = None
 
     def _compile(self, variant: Variant, rows: int | None) -> None:
         """Compile thread: compile variant for the bucket of `rows` rows (None: every bucket)."""
+        self._unpin_worker()
         t0 = time.perf_counter()
         self.planner.warmup([variant], rows=rows)
         self.metrics.variant_compiles.observe(time.perf_counter() - t0)
@@ -187,9 +213,13 @@ class Engine:
         """`fn(*args, **kwargs)` on a worker thread (JAX is thread-safe), not on the batcher's
         device thread; waits up to timeout_s, then raises DeadlineExceeded (and sets `cancel`, which
         a cooperative fn watches). Outcomes are counted like the batched requests'."""
+        def on_worker() -> Any:
+            self._unpin_worker()
+            return fn(*args, **kwargs)
+
         try:
             try:
-                result = await asyncio.wait_for(asyncio.to_thread(fn, *args, **kwargs), timeout_s)
+                result = await asyncio.wait_for(asyncio.to_thread(on_worker), timeout_s)
             except TimeoutError:
                 raise DeadlineExceeded(
                     f"the {what} did not finish within {timeout_s:.3g} s") from None

@@ -112,7 +112,8 @@ async def run_service(settings: Settings, planner: Planner, *, stop: asyncio.Eve
     config = settings.batcher.to_config()
     if config.max_batch_rows > planner.buckets[-1]:  # a batch must fit the largest compiled bucket
         config = dataclasses.replace(config, max_batch_rows=planner.buckets[-1])
-    engine = Engine(planner, config, warmup_variants=warmup_variants)
+    engine = Engine(planner, config, warmup_variants=warmup_variants,
+                    colocate_threads=settings.colocate_threads)
     http = _Server(uvicorn.Config(create_app(settings, engine), host=settings.host,
                                   port=settings.http.port, log_level="warning", lifespan="off",
                                   access_log=False))

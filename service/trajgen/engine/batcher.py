@@ -227,6 +227,25 @@ def _settle_all(settlements: list[_Settlement]) -> None:
             future.set_result(result)
 
 
+def _settle_whole(arrays: dict[str, np.ndarray],
+                  whole: list[tuple[asyncio.Future[Result], int, int, float]],
+                  compute_s: float, batch_rows: int) -> None:
+    """Runs on the event loop: resolve the futures of requests that ran in one piece of a batch.
+
+    Args:
+      arrays: the batch's outputs, each `(batch_rows, ...)`.
+      whole: (future, offset, rows, queue_s) of each request: its rows are offset:offset+rows.
+    The views are cut here rather than on the device thread: objects the event loop goes on
+    using are then made on its own CPU, not pulled across from the device thread's.
+    """
+    items = arrays.items()
+    for future, offset, rows, queue_s in whole:
+        if not future.done():
+            stop = offset + rows
+            future.set_result(Result({name: a[offset:stop] for name, a in items}, queue_s,
+                                     compute_s, batch_rows))
+
+
 def _clamp_retry_after(seconds: float) -> float:
     return min(max(seconds, RETRY_AFTER_MIN_S), RETRY_AFTER_MAX_S)
 
@@ -817,17 +836,13 @@ class Batcher:
                 error = exc
         finished_at = time.monotonic()
         compute_s = finished_at - started
-        # Copy the outputs now, once per array (run_batch may reuse its buffers next batch), and
-        # give each request views of its rows: a copy per request and array held the GIL, and so
-        # the event loop, for ~1 us each, which adds up under many small requests.
+        # Copy the outputs now, once per array (run_batch may reuse its buffers next batch); each
+        # request gets views of its rows. A copy per request and array held the GIL, and so the
+        # event loop, for ~1 us each, which adds up under many small requests.
         arrays = {name: a.copy() for name, a in arrays.items()}
-        pieces = [
-            {name: a[s.offset : s.offset + s.stop - s.start] for name, a in arrays.items()}
-            for s in batch.segments
-        ]
         settlements: list[_Settlement] = []
         finished: list[_Request] = []  # split requests whose last rows ran here
-        whole: list[tuple[_Request, dict[str, np.ndarray]]] = []  # requests run in one piece
+        whole: list[tuple[asyncio.Future[Result], int, int, float]] = []  # run in one piece
         with self._cond:
             self._running = []
             self._running_rows = 0
@@ -842,14 +857,17 @@ class Batcher:
                 self._rows += batch.rows
                 self._padded_rows += padded_rows
                 self._record_timing(compute_s, batch.rows)
-                for segment, piece in zip(batch.segments, pieces):
+                for segment in batch.segments:
                     request = segment.request
                     if request.outcome is not None:
                         continue  # cancelled, expired or stopped meanwhile: discard
                     if segment.stop - segment.start == request.rows:
                         request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
-                        whole.append((request, piece))
+                        whole.append((request.future, segment.offset, request.rows,
+                                      started - request.submitted_at))
                         continue
+                    piece = {name: a[segment.offset : segment.offset + segment.stop
+                                     - segment.start] for name, a in arrays.items()}
                     if request.queue_s is None:
                         request.queue_s = started - request.submitted_at
                     request.compute_s += compute_s
@@ -858,8 +876,6 @@ class Batcher:
                     request.rows_done += segment.stop - segment.start
                     if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
                         finished.append(request)
-        settlements += [(request.future, Result(piece, started - request.submitted_at, compute_s,
-                                                batch.rows), None) for request, piece in whole]
         for request in finished:
             try:
                 settlements.append((request.future, _assemble(request), None))
@@ -870,6 +886,8 @@ class Batcher:
             request.pieces = []
         if settlements:
             self._post(_settle_all, settlements)
+        if whole:
+            self._post(_settle_whole, arrays, whole, compute_s, batch.rows)
 
     def _device_loop(self) -> None:
         """Body of the device thread: take a batch, run it, repeat until stopped."""

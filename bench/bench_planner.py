@@ -61,6 +61,8 @@ from bench_solver import (  # noqa: E402
     true_endpoint_error,
 )
 
+from trajgen.engine.batcher import BatcherConfig  # noqa: E402  (no JAX backend starts here)
+
 SECTION = "## Planner: the paper's benchmark, dense vs sparse, network vs solver, batching"
 
 SEED = 20240608
@@ -74,7 +76,7 @@ MAX_REFINE_TRY = 5
 # Engine benchmark: concurrent callers, 1-goal requests per caller, per-request deadline.
 CALLERS = 64
 ENGINE_TIMEOUT_S = 30.0  # generous: the comparison is throughput, not admission control
-ENGINE_MAX_DELAY_S = 0.001
+ENGINE_MAX_DELAY_S = BatcherConfig.max_delay_s  # the default
 ENGINE_MAX_BATCH_ROWS = 512
 
 KERNELS_NATIVE = ("the native CPU kernels (`trajgen.native`: the sparse network and the sampled "
@@ -331,7 +333,6 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
     two placements cannot run at once) and warmed by 2 untimed requests per caller. goals/s is
     the median round's; latencies are pooled over the rounds.
     """
-    from trajgen.engine.batcher import BatcherConfig
     from trajgen.engine.engine import Engine
     from trajgen.engine.planner import Variant
     from trajgen.errors import TrajgenError

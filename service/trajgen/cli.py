@@ -282,7 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grpc-port", type=int, help="gRPC port (default 50051; 0 = any free port)")
     p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
     p.add_argument("--max-batch-rows", type=int, help="goal rows per device execution")
-    p.add_argument("--max-delay-s", type=float, help="batching delay, seconds")
+    p.add_argument("--max-delay-s", type=float,
+                   help="batching delay, seconds (default 0: dispatch as soon as the device is "
+                        "free; rows queued meanwhile share the next execution)")
     p.add_argument("--max-queue-rows", type=int, help="queue bound in goal rows (then 429)")
     p.add_argument("--default-timeout-s", type=float, help="deadline of requests without one")
     p.add_argument("--drain-grace-s", type=float, help="SIGTERM: time to finish queued work")

@@ -142,8 +142,11 @@ async def wait_until_running(device: SpiralDevice, calls: int = 1) -> None:
 
 
 async def occupy(batcher: Batcher, device: SpiralDevice, key: Hashable = "k") -> asyncio.Task:
-    """Submit a 1-row request of `key` and return its task once the (slow) device runs it."""
-    blocker = asyncio.create_task(batcher.submit(goals_of(1), key))
+    """Submit a 1-row request of `key` and return its task once the (slow) device runs it.
+
+    Its deadline is far off: with the default (1 s) it raced a device that sleeps 1 s.
+    """
+    blocker = asyncio.create_task(batcher.submit(goals_of(1), key, timeout_s=30.0))
     await wait_until_running(device)
     return blocker
 

@@ -175,3 +175,34 @@ def test_colocated_threads_share_one_cpu_and_answer_the_same(planner):
     for (a, _), (b, _) in zip(pinned, free):
         np.testing.assert_array_equal(a.params, b.params)
         np.testing.assert_array_equal(a.states, b.states)
+
+
+class _ReportingDevice:
+    """A device whose backend reports memory, as accelerators' do (the CPU's reports None)."""
+
+    def __init__(self) -> None:
+        self.in_use = 1000
+
+    def memory_stats(self) -> dict:
+        return {"bytes_in_use": self.in_use, "peak_bytes_in_use": 4096, "bytes_limit": 1 << 30,
+                "num_allocs": 7}
+
+
+def test_device_memory_is_exported_where_the_backend_reports_it():
+    import jax
+
+    from trajgen.engine.engine import EngineMetrics
+
+    on_cpu = EngineMetrics()
+    assert on_cpu.watch_device_memory(jax.devices("cpu")[0]) is False
+    assert "trajgen_device_memory_bytes" not in generate_latest(on_cpu.registry).decode()
+
+    metrics, device = EngineMetrics(), _ReportingDevice()
+    assert metrics.watch_device_memory(device) is True
+    assert metrics.watch_device_memory(device) is True  # a second engine start: no duplicate
+    device.in_use = 2048  # read at scrape time, not at registration
+    text = generate_latest(metrics.registry).decode()
+    assert 'trajgen_device_memory_bytes{kind="in_use"} 2048.0' in text
+    assert 'trajgen_device_memory_bytes{kind="peak"} 4096.0' in text
+    assert 'trajgen_device_memory_bytes{kind="limit"} 1.073741824e+09' in text
+    assert "num_allocs" not in text

@@ -66,8 +66,11 @@ class BatcherConfig:
     Attributes:
       max_batch_rows: goal rows per device execution (requests are split to fit).
       max_delay_s: how long the device thread waits, after the oldest queued request arrived, for
-        more rows of the same key before it dispatches a batch that is not full; 0 dispatches as
-        soon as the device is free.
+        more rows of the same key before it dispatches a batch that is not full; 0 (the default)
+        dispatches as soon as the device is free. Rows still share executions under load, as
+        they queue while the device works; a delay only holds a lone request back (in process
+        on docs/benchmarks.md's machine, 1 ms took one caller's 1-goal requests from 0.45 ms to
+        1.5 ms at the median and cut 16 callers' throughput by a third, without gaining at 64).
       max_queue_rows: bound of the queue in goal rows (not requests); beyond it, Overloaded.
       default_timeout_s: per-request deadline when the caller gives none, seconds.
       stall_after_s: the device thread counts as stuck (stats().alive is False) when work is queued
@@ -75,7 +78,7 @@ class BatcherConfig:
     """
 
     max_batch_rows: int = 4096
-    max_delay_s: float = 0.001
+    max_delay_s: float = 0.0
     max_queue_rows: int = 65536
     default_timeout_s: float = 1.0
     stall_after_s: float = 10.0

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
+import jax
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
@@ -24,6 +26,9 @@ from trajgen.limits import DEFAULT_COLOCATE_THREADS, DEFAULT_OPTIMIZE_TIME_MS
 LATENCY_BUCKETS_S = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25,
                      0.5, 1.0, 2.5, 5.0)
 ROW_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
+# `Device.memory_stats()` keys exported as trajgen_device_memory_bytes{kind=...}.
+DEVICE_MEMORY_KINDS = {"bytes_in_use": "in_use", "peak_bytes_in_use": "peak",
+                       "bytes_limit": "limit"}
 
 
 class Timing(NamedTuple):
@@ -63,6 +68,23 @@ class EngineMetrics:
             "trajgen_in_flight_rejections",
             "Requests a transport refused at its in-flight bound (before the engine saw them)",
             ["transport"], registry=r)
+        self.device_memory: Gauge | None = None
+
+    def watch_device_memory(self, device: Any) -> bool:
+        """Export trajgen_device_memory_bytes{kind=in_use|peak|limit}, read from
+        `device.memory_stats()` at each scrape, where the backend reports it (accelerators do;
+        the CPU backend returns None, and then nothing is exported). Returns whether it is."""
+        stats = device.memory_stats()
+        if not stats or self.device_memory is not None:
+            return self.device_memory is not None
+        self.device_memory = Gauge("trajgen_device_memory_bytes",
+                                   "Accelerator memory as its backend reports it", ["kind"],
+                                   registry=self.registry)
+        for key, kind in DEVICE_MEMORY_KINDS.items():
+            if key in stats:
+                self.device_memory.labels(kind).set_function(
+                    lambda key=key: (device.memory_stats() or {}).get(key, math.nan))
+        return True
 
 
 class Engine:
@@ -112,6 +134,7 @@ class Engine:
         t0 = time.perf_counter()
         self.planner.warmup(list(self.warmup_variants))
         self.metrics.compile_seconds.set(time.perf_counter() - t0)
+        self.metrics.watch_device_memory(jax.devices()[0])  # the default device: the weights
         if self.colocate_threads and self._loop_cpu is None:
             self._loop_cpu = hold_one_cpu()  # before the batcher starts: its thread inherits it
         await self.batcher.start()

@@ -24,7 +24,8 @@ per round, and the first of those, "cold" after other work, is reported beside t
      of both (`bench_solver.true_endpoint_error`: 256-node Gauss-Legendre in float64).
   4. jacobians=True (100 states) against the plain call.
   5. The Engine: 64 concurrent asyncio callers sending 1-goal requests, batched vs
-     max_batch_rows=1, with the default thread placement and with colocate_threads=True.
+     max_batch_rows=1, and one caller alone, with the default thread placement and with
+     colocate_threads=True.
   6. Peak RSS and cold start-up time (load + warm-up of every bucket) in a fresh subprocess.
 
 Per-call figures are the median of the warm calls ("Hz" = 1 / median); the best call and the
@@ -99,9 +100,9 @@ TARGET_BATCHING = 10.0
 # 20 gave ~0.1 s, where one scheduler hiccup moved the ratio by 20 %) and a max_batch_rows=1
 # round of `single_requests` per caller (about as long).
 FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "burst": 3, "requests": 100,
-        "single_requests": 10, "engine_rounds": 7, "pool": 200}
+        "single_requests": 10, "lone_requests": 200, "engine_rounds": 7, "pool": 200}
 QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "burst": 2, "requests": 5,
-         "single_requests": 2, "engine_rounds": 2, "pool": 30}
+         "single_requests": 2, "lone_requests": 20, "engine_rounds": 2, "pool": 30}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -339,16 +340,18 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
 
     variant = Variant(num_samples=NUM_SAMPLES)
     goals = np.concatenate(pool)  # every caller takes its own rows
-    configs = {"batched": BatcherConfig(max_batch_rows=ENGINE_MAX_BATCH_ROWS,
-                                        max_delay_s=ENGINE_MAX_DELAY_S),
-               "single": BatcherConfig(max_batch_rows=1, max_delay_s=ENGINE_MAX_DELAY_S)}
-    per_caller = {"batched": reps["requests"], "single": reps["single_requests"]}
+    batched = BatcherConfig(max_batch_rows=ENGINE_MAX_BATCH_ROWS, max_delay_s=ENGINE_MAX_DELAY_S)
+    single = BatcherConfig(max_batch_rows=1, max_delay_s=ENGINE_MAX_DELAY_S)
+    # load -> (batcher config, callers, requests per caller); "lone" is one caller's latency
+    loads = {"batched": (batched, CALLERS, reps["requests"]),
+             "single": (single, CALLERS, reps["single_requests"]),
+             "lone": (batched, 1, reps["lone_requests"])}
     placements = {"": False, " colocated": True}  # name suffix -> colocate_threads
 
     async def rounds() -> dict:
         figures = {name + suffix: {"rates": [], "latencies": [], "errors": 0, "batch_rows": [],
                                    "compute_ms": [], "batches": 0, "wall_s": 0.0}
-                   for suffix in placements for name in configs}
+                   for suffix in placements for name in loads}
 
         async def caller(engine: Engine, c: int, count: int, into: dict | None) -> None:
             for i in range(count):
@@ -369,18 +372,19 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
             for suffix, colocate in placements.items():
                 engines = {name: Engine(planner, config, warmup_variants=(variant,),
                                         colocate_threads=colocate)
-                           for name, config in configs.items()}
+                           for name, (config, _, _) in loads.items()}
                 for engine in engines.values():
                     await engine.start()
                 try:
                     for name, engine in engines.items():
                         f = figures[name + suffix]
-                        await asyncio.gather(*(caller(engine, c, 2, None) for c in range(CALLERS)))
+                        _, callers, count = loads[name]
+                        await asyncio.gather(*(caller(engine, c, 2, None) for c in range(callers)))
                         batches_before = engine.batcher.stats().batches
                         done_before = len(f["latencies"])
                         t0 = time.perf_counter()
-                        await asyncio.gather(*(caller(engine, c, per_caller[name], f)
-                                               for c in range(CALLERS)))
+                        await asyncio.gather(*(caller(engine, c, count, f)
+                                               for c in range(callers)))
                         wall = time.perf_counter() - t0
                         f["rates"].append((len(f["latencies"]) - done_before) / wall)
                         f["batches"] += engine.batcher.stats().batches - batches_before
@@ -541,6 +545,12 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
                      f"{x['batches']:,} batches, mean {x['mean_batch_rows']:.1f} rows and "
                      f"{x['batch_ms']:.2f} ms device time each; device busy "
                      f"{100 * x['device_busy']:.0f} % of the wall time", "", ""))
+    lone, lone_c = e["lone"], e["lone colocated"]
+    rows.append(("   Engine, one caller x 1-goal requests (latency at light load), "
+                 f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}",
+                 f"p50 {lone['p50_ms']:.3f} ms, p99 {lone['p99_ms']:.3f} ms; colocate_threads=True: "
+                 f"p50 {lone_c['p50_ms']:.3f} ms, p99 {lone_c['p99_ms']:.3f} ms; "
+                 f"{lone['requests']:,} requests each", "", ""))
     rows.append(("   one 1-goal call alone (`run_bucket`, 1-row bucket, outside the engine)",
                  timing_cell(r["one_goal"]), "", ""))
     ratios = e["round_ratios"]
@@ -709,8 +719,9 @@ docstring gives the method).
   the default thread placement and then with colocate_threads=True (the loop and device threads
   pinned to one CPU; each placement's engines are started for its turn), {reps['requests']}
   requests per caller batched, then {reps['single_requests']} per caller with
-  max_batch_rows=1; goals/s is the median round's (over the round's wall time); latency per
-  request as the caller sees it, over all rounds.
+  max_batch_rows=1, then one caller alone sending {reps['lone_requests']} (the latency of a
+  lightly loaded engine); goals/s is the median round's (over the round's wall time); latency
+  per request as the caller sees it, over all rounds.
   BatcherConfig(max_batch_rows={ENGINE_MAX_BATCH_ROWS} or 1, max_delay_s={ENGINE_MAX_DELAY_S}),
   timeout {ENGINE_TIMEOUT_S:g} s; buckets {planner.buckets}.
 - Cold start: a fresh `python -c` process; `Planner.load()` through `warmup([Variant()])` (every

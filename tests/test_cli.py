@@ -62,30 +62,21 @@ def test_serve_takes_the_kernels_from_flag_or_environment(monkeypatch):
         build_parser().parse_args(["serve", "--kernels", "fast"])
 
 
-def test_serve_takes_the_cpu_dispatch_mode_from_flag_or_environment(monkeypatch):
+@pytest.mark.parametrize(("flag", "field"), [("cpu-async-dispatch", "cpu_async_dispatch"),
+                                             ("colocate-threads", "colocate_threads")])
+def test_serve_takes_its_switches_from_flag_or_environment(monkeypatch, flag, field):
     from trajgen.cli import _serve_overrides, build_parser
     from trajgen.config import Settings
 
-    parse = build_parser().parse_args
-    assert Settings(**_serve_overrides(parse(["serve"]))).cpu_async_dispatch is False
-    assert Settings(**_serve_overrides(parse(["serve", "--cpu-async-dispatch"]))).cpu_async_dispatch
-    monkeypatch.setenv("TRAJGEN_CPU_ASYNC_DISPATCH", "true")
-    assert Settings(**_serve_overrides(parse(["serve"]))).cpu_async_dispatch is True
-    assert Settings(**_serve_overrides(parse(["serve", "--no-cpu-async-dispatch"]))
-                    ).cpu_async_dispatch is False
+    def setting(*argv: str) -> bool:
+        return getattr(Settings(**_serve_overrides(build_parser().parse_args(["serve", *argv]))),
+                       field)
 
-
-def test_serve_takes_thread_colocation_from_flag_or_environment(monkeypatch):
-    from trajgen.cli import _serve_overrides, build_parser
-    from trajgen.config import Settings
-
-    parse = build_parser().parse_args
-    assert Settings(**_serve_overrides(parse(["serve"]))).colocate_threads is False
-    assert Settings(**_serve_overrides(parse(["serve", "--colocate-threads"]))).colocate_threads
-    monkeypatch.setenv("TRAJGEN_COLOCATE_THREADS", "true")
-    assert Settings(**_serve_overrides(parse(["serve"]))).colocate_threads is True
-    assert Settings(**_serve_overrides(parse(["serve", "--no-colocate-threads"]))
-                    ).colocate_threads is False
+    assert setting() is False  # both default off
+    assert setting(f"--{flag}") is True
+    monkeypatch.setenv(f"TRAJGEN_{field.upper()}", "true")
+    assert setting() is True
+    assert setting(f"--no-{flag}") is False
 
 
 def test_the_cpu_dispatch_mode_takes_effect_only_before_jax_starts():

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import threading
 
-# The calling thread's CPUs, or None where the platform cannot say (only Linux has them).
+# os's affinity calls; None where the platform lacks them (only Linux has them).
 _getaffinity = getattr(os, "sched_getaffinity", None)
 _setaffinity = getattr(os, "sched_setaffinity", None)
 

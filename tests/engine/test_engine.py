@@ -177,6 +177,20 @@ def test_colocated_threads_share_one_cpu_and_answer_the_same(planner):
         np.testing.assert_array_equal(a.states, b.states)
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="thread affinity is Linux-only")
+def test_a_failed_start_gives_the_loop_thread_its_cpus_back(planner):
+    everywhere = frozenset(os.sched_getaffinity(0))
+
+    async def scenario():
+        engine = Engine(planner, warmup_variants=(VARIANT,), colocate_threads=True)
+        await engine.batcher.stop()  # a stopped batcher cannot be started
+        with pytest.raises(RuntimeError, match="cannot be started again"):
+            await engine.start()
+        return frozenset(os.sched_getaffinity(0))
+
+    assert asyncio.run(scenario()) == everywhere
+
+
 class _ReportingDevice:
     """A device whose backend reports memory, as accelerators' do (the CPU's reports None)."""
 

@@ -137,7 +137,11 @@ class Engine:
         self.metrics.watch_device_memory(jax.devices()[0])  # the default device: the weights
         if self.colocate_threads and self._loop_cpu is None:
             self._loop_cpu = hold_one_cpu()  # before the batcher starts: its thread inherits it
-        await self.batcher.start()
+        try:
+            await self.batcher.start()
+        except BaseException:
+            self._release_loop_cpu()
+            raise
         self.ready = True
         self.metrics.ready.set(1)
 
@@ -153,6 +157,9 @@ class Engine:
         self.metrics.ready.set(0)
         await self.batcher.stop(grace_s=grace_s)
         self._compiler.shutdown(wait=False, cancel_futures=True)
+        self._release_loop_cpu()
+
+    def _release_loop_cpu(self) -> None:
         if self._loop_cpu is not None:
             release_cpu()
             self._loop_cpu = None

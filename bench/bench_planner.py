@@ -324,12 +324,14 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
 
 
 def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
-    """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1, each with the
-    engine's threads placed as by default and colocated on one CPU (`colocate_threads`).
+    """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1, and one caller
+    alone, each with the engine's threads placed as by default and colocated on one CPU
+    (`colocate_threads`).
 
-    All four engines take turns on one event loop: `engine_rounds` rounds, each running, for
-    each placement, a batched round (`requests` per caller) and then a max_batch_rows=1 round
-    (`single_requests` per caller, sized to last about as long), so all see the same machine.
+    The six engines (three loads, two placements) take turns on one event loop: `engine_rounds`
+    rounds, each running, for each placement, a batched round (`requests` per caller), a
+    max_batch_rows=1 round (`single_requests` per caller, sized to last about as long) and one
+    caller's `lone_requests`, so all see the same machine.
     The engines of a placement are started for their turn (the pin is the loop thread's, so the
     two placements cannot run at once) and warmed by 2 untimed requests per caller. goals/s is
     the median round's; latencies are pooled over the rounds.

@@ -59,9 +59,9 @@ DEFAULT_KERNELS = "auto"
 # to JAX's worker thread and back cost about 0.1 ms a call here (docs/benchmarks.md).
 DEFAULT_CPU_ASYNC_DISPATCH = False
 # Whether the engine pins its event-loop thread and its device thread to one CPU. Faster for small
-# requests (trajgen.engine.affinity says why; docs/benchmarks.md measures both ways), but a pin
-# does not move when other work comes to its CPU: turn it on where the process has its CPUs to
-# itself (a dedicated machine, a Kubernetes pod with exclusive CPUs).
+# requests in process (trajgen.engine.affinity says why; docs/benchmarks.md measures both ways),
+# but a pin does not move when other work comes to its CPU (served on a 2-core machine shared with
+# its clients it was slower under load, docs/service.md): for processes with CPUs of their own.
 DEFAULT_COLOCATE_THREADS = False
 # Compiled planner variants kept at once (each holds one executable per bucket); the least
 # recently used one beyond this is dropped and compiles again on its next use.

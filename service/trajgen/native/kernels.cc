@@ -925,16 +925,20 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
 
 }  // namespace
 
+// The network's tables (`native.NetTables`), after the inputs of both network kernels.
+#define TRAJGEN_NET_TABLES(DT)                        \
+      .Arg<ffi::Buffer<DT>>() /* centres (R, D, K) */ \
+      .Arg<ffi::Buffer<DT>>() /* inv_widths (R, D, K) */ \
+      .Arg<ffi::Buffer<DT>>() /* weights (R, O, K) */ \
+      .Arg<ffi::Buffer<DT>>() /* bias (R, O) */
+
 #define TRAJGEN_NET_BINDING(DT)                       \
   ffi::Ffi::Bind()                                    \
       .Ctx<ffi::ThreadPool>()                         \
       .Arg<ffi::Buffer<DT>>()       /* xn (n, D) */   \
       .Arg<ffi::Buffer<ffi::S32>>() /* regions (n, P) */ \
       .Arg<ffi::Buffer<DT>>()       /* gamma (n, P) */ \
-      .Arg<ffi::Buffer<DT>>()       /* centres (R, D, K) */ \
-      .Arg<ffi::Buffer<DT>>()       /* inv_widths (R, D, K) */ \
-      .Arg<ffi::Buffer<DT>>()       /* weights (R, O, K) */ \
-      .Arg<ffi::Buffer<DT>>()       /* bias (R, O) */ \
+      TRAJGEN_NET_TABLES(DT)                          \
       .Attr<int64_t>("inputs")                        \
       .Attr<int64_t>("outputs")                       \
       .Attr<int64_t>("centres_per_region")            \
@@ -982,10 +986,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralJacF64, SpiralJacobian<ffi::F64>,
   ffi::Ffi::Bind()                                    \
       .Ctx<ffi::ThreadPool>()                         \
       .Arg<ffi::Buffer<DT>>() /* goals (n, G) */      \
-      .Arg<ffi::Buffer<DT>>() /* centres (R, D, K) */ \
-      .Arg<ffi::Buffer<DT>>() /* inv_widths (R, D, K) */ \
-      .Arg<ffi::Buffer<DT>>() /* weights (R, O, K) */ \
-      .Arg<ffi::Buffer<DT>>() /* bias (R, O) */       \
+      TRAJGEN_NET_TABLES(DT)                          \
       .Attr<int64_t>("goal_width")                    \
       .Attr<int64_t>("centres_per_region")            \
       .Attr<double>("skip_below")                     \

@@ -216,9 +216,7 @@ def _drain_summary(engine) -> str:
     work it had admitted (the engine checks readiness itself first, label "not_ready"), which
     is exactly what the drain did not finish within drain_grace_s.
     """
-    counts = {sample.labels["outcome"]: int(sample.value)
-              for metric in engine.metrics.requests.collect() for sample in metric.samples
-              if sample.name.endswith("_total")}
+    counts = engine.metrics.requests.outcomes()
     return (f"{counts.get('ok', 0)} requests answered OK, {counts.get('NotReady', 0)} accepted "
             "requests dropped")
 

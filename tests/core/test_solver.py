@@ -172,3 +172,27 @@ def test_iteration_budget_is_honoured():
     # a single Newton step from the guess cannot reach 1e-6 for most goals, and is not claimed to
     assert result.converged.mean() < 0.5
     assert np.all(result.residual[result.converged] <= 1e-6)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("rows", [1, 12, 13, 200])  # both sides of SMALL_FINITE_CHECK values
+def test_goal_arrays_with_a_value_that_is_not_finite_are_rejected(dtype, rows):
+    assert (rows * 5 <= solver.SMALL_FINITE_CHECK) == (rows <= 12)
+    goals = np.tile(np.array([[5.0, 1.0, 0.2, 0.0, 0.0]], dtype), (rows, 1))
+    assert np.array_equal(solver.as_goal_array(goals, dtype=dtype), goals)
+    for bad in (np.nan, np.inf, -np.inf):
+        for row, col in ((0, 0), (rows // 2, 2), (rows - 1, 4)):  # first, inner, last value
+            spoilt = goals.copy()
+            spoilt[row, col] = bad
+            field = solver.GOAL_COLUMNS[col]
+            with pytest.raises(InvalidRequest, match=rf"goals\[{row}\]\.{field}"):
+                solver.as_goal_array(spoilt, dtype=dtype)
+    mixed = goals.copy()
+    mixed[0, 0], mixed[rows - 1, 1] = np.inf, -np.inf  # the sum is NaN
+    with pytest.raises(InvalidRequest, match=r"goals\[0\]\.x"):
+        solver.as_goal_array(mixed, dtype=dtype)
+
+
+def test_finite_goals_whose_sum_overflows_are_accepted():
+    huge = np.array([[1e308, 1e308, 0.0, 0.0, 0.0]])  # finite, but their sum is not
+    assert np.array_equal(solver.as_goal_array(huge), huge)

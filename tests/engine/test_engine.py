@@ -205,7 +205,7 @@ class _ReportingDevice:
 def test_device_memory_is_exported_where_the_backend_reports_it():
     import jax
 
-    from trajgen.engine.engine import EngineMetrics
+    from trajgen.engine.metrics import EngineMetrics
 
     on_cpu = EngineMetrics()
     assert on_cpu.watch_device_memory(jax.devices("cpu")[0]) is False

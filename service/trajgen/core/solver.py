@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import enum
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -110,6 +111,22 @@ class SolveResult(NamedTuple):
     feasible: np.ndarray
 
 
+# Up to this many values, `_all_finite` sums them in Python (0.25 us for one goal row) rather than
+# running numpy's isfinite and all (1 us): it runs for every request.
+SMALL_FINITE_CHECK = 64
+
+
+def _all_finite(values: np.ndarray) -> bool:
+    """No NaN or infinity in `values`.
+
+    A finite sum has none (NaN and infinities propagate, and +inf and -inf together make NaN);
+    a sum that is not finite may also have overflowed, so numpy then decides.
+    """
+    if values.size <= SMALL_FINITE_CHECK and math.isfinite(sum(values.ravel().tolist())):
+        return True
+    return bool(np.isfinite(values).all())
+
+
 def as_goal_array(goals: object, *, dtype: type = np.float64) -> np.ndarray:
     """Validate goals and pad them to 5 columns.
 
@@ -121,7 +138,7 @@ def as_goal_array(goals: object, *, dtype: type = np.float64) -> np.ndarray:
       InvalidRequest: wrong shape, or a value that is not a finite number (names row and column).
     """
     if (isinstance(goals, np.ndarray) and goals.dtype == dtype and goals.ndim == 2
-            and goals.shape[1] == len(GOAL_COLUMNS) and len(goals) and np.isfinite(goals).all()):
+            and goals.shape[1] == len(GOAL_COLUMNS) and len(goals) and _all_finite(goals)):
         return goals.copy()  # already what this returns (the common case of the batcher's callers)
     try:
         arr = np.asarray(goals, dtype=np.float64)

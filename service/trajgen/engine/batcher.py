@@ -180,6 +180,7 @@ class _Request:
     """One submit. Fields after `future` change under the batcher's lock only."""
 
     goals: np.ndarray  # (n, 5) float32, the batcher's own copy
+    rows: int  # n
     key: Hashable
     priority: Priority
     seq: int  # submit order, for age
@@ -195,18 +196,10 @@ class _Request:
     compute_s: float = 0.0
     batch_rows: int = 0
 
-    @property
-    def rows(self) -> int:
-        return self.goals.shape[0]
 
-
-class _Segment(NamedTuple):
-    """Rows `start:stop` of `request`, placed at `offset` in a batch."""
-
-    request: _Request
-    start: int
-    stop: int
-    offset: int
+# (request, start, stop, offset): rows start:stop of the request, placed at offset in a batch. A
+# plain tuple: the device thread makes one per request of every batch.
+_Segment = tuple[_Request, int, int, int]
 
 
 class _Batch(NamedTuple):
@@ -374,7 +367,9 @@ class Batcher:
             raise TypeError("run_batch must be callable")
         self._run_batch = run_batch
         self._config = config
-        self._cond = threading.Condition()
+        # Hot paths enter the lock itself: a Condition's __enter__ and __exit__ are Python calls.
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
         self._state = _State.NEW
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -419,7 +414,7 @@ class Batcher:
     async def start(self) -> None:
         """Start the device thread on the running event loop; a second call does nothing."""
         loop = asyncio.get_running_loop()
-        with self._cond:
+        with self._lock:
             if self._state is _State.RUNNING:
                 if loop is not self._loop:
                     raise RuntimeError("Batcher was started on another event loop")
@@ -443,7 +438,7 @@ class Batcher:
         """
         if not _is_real(grace_s) or grace_s < 0:
             raise ValueError("grace_s must be a finite number >= 0")
-        with self._cond:
+        with self._lock:
             if self._state is _State.NEW:
                 self._state = _State.STOPPED
                 return
@@ -457,7 +452,7 @@ class Batcher:
             await asyncio.wait_for(self._exited.wait(), timeout=grace_s)
         except TimeoutError:
             pass
-        with self._cond:
+        with self._lock:
             self._state = _State.STOPPED
             leftovers = [r for by_key in self._queues.values() for q in by_key.values() for r in q]
             leftovers += self._running
@@ -516,7 +511,7 @@ class Batcher:
         level = _check_priority(priority)
         hash(key)  # a TypeError here, before anything is queued
         loop = asyncio.get_running_loop()
-        with self._cond:
+        with self._lock:
             if self._state is not _State.RUNNING:
                 raise NotReady(
                     "the batcher is not started" if self._state is _State.NEW
@@ -534,7 +529,7 @@ class Batcher:
             self._admit(rows, level, timeout, now)
             self._key_width[key] = rows_array.shape[1]
             request = _Request(
-                goals=rows_array, key=key, priority=level, seq=self._seq, submitted_at=now,
+                goals=rows_array, rows=rows, key=key, priority=level, seq=self._seq, submitted_at=now,
                 timeout_s=timeout, deadline=now + timeout, future=loop.create_future(),
             )
             self._seq += 1
@@ -548,7 +543,7 @@ class Batcher:
         try:
             return await future
         except asyncio.CancelledError:
-            with self._cond:
+            with self._lock:
                 if self._retire(request, _Outcome.CANCELLED):
                     self._cancelled += 1
             if future.done() and not future.cancelled():
@@ -610,7 +605,10 @@ class Batcher:
         if self._queued_rows == 0 and not self._running:
             self._progress_at = now  # the stall clock starts when idle work arrives
         by_key = self._queues[request.priority]
-        by_key.setdefault(request.key, collections.deque()).append(request)
+        queue = by_key.get(request.key)
+        if queue is None:
+            queue = by_key[request.key] = collections.deque()
+        queue.append(request)
         self._count_queued(request.priority, request.key, request.rows)
         self._queued_requests += 1
 
@@ -660,7 +658,7 @@ class Batcher:
     def _expire(self, request: _Request) -> None:
         """On the event loop at the request's deadline: fail it unless it already finished (then
         its settlement is on the way, DeadlineExceeded included when the device thread dropped it)."""
-        with self._cond:
+        with self._lock:
             expired_now = self._retire(request, _Outcome.EXPIRED)
             if expired_now:
                 self._expired += 1
@@ -752,7 +750,7 @@ class Batcher:
                 take = min(budget, request.rows - request.next_row)
                 start = request.next_row
                 request.next_row += take
-                segments.append(_Segment(request, start, start + take, offset))
+                segments.append((request, start, start + take, offset))
                 offset += take
                 taken += take
                 budget -= take
@@ -792,7 +790,7 @@ class Batcher:
 
     def _next_batch(self) -> _Batch | None:
         """Block until a batch is due and take it; None when the thread should exit."""
-        with self._cond:
+        with self._lock:
             while True:
                 now = time.monotonic()
                 if self._should_exit(now):
@@ -814,8 +812,9 @@ class Batcher:
                     self._post(_settle_all, expired)
                 if not segments:
                     continue
-                self._running = [segment.request for segment in segments]
-                rows = segments[-1].offset + segments[-1].stop - segments[-1].start
+                self._running = [segment[0] for segment in segments]
+                _, start, stop, offset = segments[-1]
+                rows = offset + stop - start
                 self._running_rows = rows
                 self._running_since = now
                 self._progress_at = now
@@ -823,7 +822,9 @@ class Batcher:
 
     def _execute(self, batch: _Batch) -> None:
         """Run one batch and settle the requests it finished or failed."""
-        goals = np.concatenate([s.request.goals[s.start : s.stop] for s in batch.segments])
+        goals = np.concatenate([request.goals if stop - start == request.rows
+                                else request.goals[start:stop]
+                                for request, start, stop, _ in batch.segments])
         started = time.monotonic()
         error: Exception | None = None
         arrays: dict[str, np.ndarray] = {}
@@ -846,37 +847,36 @@ class Batcher:
         settlements: list[_Settlement] = []
         finished: list[_Request] = []  # split requests whose last rows ran here
         whole: list[tuple[asyncio.Future[Result], int, int, float]] = []  # run in one piece
-        with self._cond:
+        with self._lock:
             self._running = []
             self._running_rows = 0
             self._progress_at = finished_at
             if error is not None:
                 self._failed_batches += 1
-                for segment in batch.segments:
-                    if self._retire(segment.request, _Outcome.FAILED):
-                        settlements.append((segment.request.future, None, error))
+                for request, *_ in batch.segments:
+                    if self._retire(request, _Outcome.FAILED):
+                        settlements.append((request.future, None, error))
             else:
                 self._batches += 1
                 self._rows += batch.rows
                 self._padded_rows += padded_rows
                 self._record_timing(compute_s, batch.rows)
-                for segment in batch.segments:
-                    request = segment.request
+                for request, start, stop, offset in batch.segments:
                     if request.outcome is not None:
                         continue  # cancelled, expired or stopped meanwhile: discard
-                    if segment.stop - segment.start == request.rows:
+                    rows = stop - start
+                    if rows == request.rows:
                         request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
-                        whole.append((request.future, segment.offset, request.rows,
+                        whole.append((request.future, offset, rows,
                                       started - request.submitted_at))
                         continue
-                    piece = {name: a[segment.offset : segment.offset + segment.stop
-                                     - segment.start] for name, a in arrays.items()}
+                    piece = {name: a[offset : offset + rows] for name, a in arrays.items()}
                     if request.queue_s is None:
                         request.queue_s = started - request.submitted_at
                     request.compute_s += compute_s
                     request.batch_rows = max(request.batch_rows, batch.rows)
                     request.pieces.append(piece)
-                    request.rows_done += segment.stop - segment.start
+                    request.rows_done += rows
                     if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
                         finished.append(request)
         for request in finished:
@@ -913,7 +913,7 @@ class Batcher:
 
     def stats(self) -> BatcherStats:
         """A consistent snapshot of queue depth, counters and health."""
-        with self._cond:
+        with self._lock:
             now = time.monotonic()
             idle = self._queued_rows == 0 and not self._running
             thread_ok = self._thread is not None and self._thread.is_alive()

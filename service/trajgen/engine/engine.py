@@ -1,9 +1,8 @@
-"""The engine both transports share: planner behind the batcher, readiness and Prometheus metrics."""
+"""The engine both transports share: planner behind the batcher, readiness, metrics."""
 
 from __future__ import annotations
 
 import asyncio
-import math
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -11,24 +10,16 @@ from typing import Any, NamedTuple
 
 import jax
 import numpy as np
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from trajgen.core.solver import as_goal_array
 from trajgen.engine.affinity import PROCESS_CPUS, hold_one_cpu, pin_thread, release_cpu
 from trajgen.engine.batcher import Batcher, BatcherConfig, BatchOutput, Priority
 from trajgen.engine.controls import widen
+from trajgen.engine.metrics import OK, EngineMetrics
 from trajgen.engine.optimize import CostSpec, OptimizeResult, optimize_goals
 from trajgen.engine.planner import Plan, Planner, Variant
 from trajgen.errors import DeadlineExceeded, InvalidRequest, NotReady, TrajgenError
 from trajgen.limits import DEFAULT_COLOCATE_THREADS, DEFAULT_OPTIMIZE_TIME_MS
-
-# Histogram buckets from 50 microseconds to 5 seconds: planning work is sub-millisecond per row.
-LATENCY_BUCKETS_S = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25,
-                     0.5, 1.0, 2.5, 5.0)
-ROW_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
-# `Device.memory_stats()` keys exported as trajgen_device_memory_bytes{kind=...}.
-DEVICE_MEMORY_KINDS = {"bytes_in_use": "in_use", "peak_bytes_in_use": "peak",
-                       "bytes_limit": "limit"}
 
 
 class Timing(NamedTuple):
@@ -37,54 +28,6 @@ class Timing(NamedTuple):
     queue_ms: float
     compute_ms: float
     batch_rows: int
-
-
-class EngineMetrics:
-    """The engine's Prometheus metrics, in their own registry (one engine, one registry)."""
-
-    def __init__(self, registry: CollectorRegistry | None = None) -> None:
-        self.registry = registry or CollectorRegistry()
-        r = self.registry
-        self.requests = Counter("trajgen_requests", "Planning requests by outcome", ["outcome"],
-                                registry=r)
-        self.goals = Counter("trajgen_goals", "Goal rows planned", registry=r)
-        self.queue_seconds = Histogram("trajgen_queue_seconds", "Time from admission to execution",
-                                       buckets=LATENCY_BUCKETS_S, registry=r)
-        self.compute_seconds = Histogram("trajgen_compute_seconds", "Device time of a request",
-                                         buckets=LATENCY_BUCKETS_S, registry=r)
-        self.batch_rows = Histogram("trajgen_batch_rows", "Goal rows per device execution",
-                                    buckets=ROW_BUCKETS, registry=r)
-        self.padding_ratio = Gauge("trajgen_padding_ratio",
-                                   "Padded rows / executed rows over all batches so far", registry=r)
-        self.queue_rows = Gauge("trajgen_queue_rows", "Goal rows waiting in the queue", registry=r)
-        self.compile_seconds = Gauge("trajgen_compile_seconds",
-                                     "Time to compile every bucket at start-up", registry=r)
-        self.variant_compiles = Histogram(
-            "trajgen_variant_compile_seconds",
-            "Time to compile every bucket of a variant first used after start-up",
-            buckets=(0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0), registry=r)
-        self.ready = Gauge("trajgen_ready", "1 once the model is loaded and warmed up", registry=r)
-        self.in_flight_rejections = Counter(
-            "trajgen_in_flight_rejections",
-            "Requests a transport refused at its in-flight bound (before the engine saw them)",
-            ["transport"], registry=r)
-        self.device_memory: Gauge | None = None
-
-    def watch_device_memory(self, device: Any) -> bool:
-        """Export trajgen_device_memory_bytes{kind=in_use|peak|limit}, read from
-        `device.memory_stats()` at each scrape, where the backend reports it (accelerators do;
-        the CPU backend returns None, and then nothing is exported). Returns whether it is."""
-        stats = device.memory_stats()
-        if not stats or self.device_memory is not None:
-            return self.device_memory is not None
-        self.device_memory = Gauge("trajgen_device_memory_bytes",
-                                   "Accelerator memory as its backend reports it", ["kind"],
-                                   registry=self.registry)
-        for key, kind in DEVICE_MEMORY_KINDS.items():
-            if key in stats:
-                self.device_memory.labels(kind).set_function(
-                    lambda key=key: (device.memory_stats() or {}).get(key, math.nan))
-        return True
 
 
 class Engine:
@@ -112,7 +55,7 @@ class Engine:
         self.metrics = metrics or EngineMetrics()
         self.batcher = Batcher(self._run_batch, config)
         self.metrics.queue_rows.set_function(lambda: self.batcher.queued_rows)
-        self._ok = self.metrics.requests.labels("ok")
+        self._tally = self.metrics.requests
         # New variants compile here, one at a time, never on the batcher's device thread.
         self._compiler = ThreadPoolExecutor(max_workers=1, thread_name_prefix="trajgen-compile")
         self._compiling: dict[tuple[Variant, int], asyncio.Future[None]] = {}
@@ -213,29 +156,27 @@ class Engine:
         """
         self._check_ready()
         try:
-            if not self.planner.is_warm(variant):  # a warm variant was checked when compiled
+            warm = self.planner.is_warm(variant)  # compiled for every bucket, so checked then
+            if not warm:
                 variant.check()
             if bool(variant.speed_profile) != (profile is not None):
                 raise InvalidRequest("a speed profile's kind and its numbers go together",
                                      field="speed_profile")
             rows = widen(as_goal_array(goals, dtype=np.float32), profile)  # a fresh array
-            if not self.planner.is_warm(variant, len(rows)):
+            if not warm and not self.planner.is_warm(variant, len(rows)):
                 timeout_s = await self._compiled(variant, len(rows), timeout_s)
             result = await self.batcher.submit(rows, variant, timeout_s=timeout_s,
                                                priority=priority, owned=True)
         except TrajgenError as exc:
-            self.metrics.requests.labels(type(exc).__name__).inc()
+            self._tally.count(type(exc).__name__)
             raise
-        self._ok.inc()
-        self.metrics.goals.inc(len(rows))
-        self.metrics.queue_seconds.observe(result.queue_s)
-        self.metrics.compute_seconds.observe(result.compute_s)
-        plan = Plan._make(map(result.arrays.get, Plan._fields))
+        self._tally.answered(len(rows), result.queue_s, result.compute_s)
+        plan = Plan(**result.arrays)
         return plan, Timing(result.queue_s * 1e3, result.compute_s * 1e3, result.batch_rows)
 
     def _check_ready(self) -> None:
         if not self.ready:
-            self.metrics.requests.labels("not_ready").inc()
+            self._tally.count("not_ready")
             raise NotReady("the engine is not ready (warming up or draining)")
 
     async def _on_worker(self, what: str, timeout_s: float, fn: Any, *args: Any,
@@ -257,9 +198,9 @@ class Engine:
                 if cancel is not None:
                     cancel.set()  # the worker stops after its current step if still running
         except TrajgenError as exc:
-            self.metrics.requests.labels(type(exc).__name__).inc()
+            self._tally.count(type(exc).__name__)
             raise
-        self._ok.inc()
+        self._tally.count(OK)
         return result
 
     async def vjp(self, goals: object, state_cotangents: object, *, refine_steps: int = 0,

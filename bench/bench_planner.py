@@ -24,8 +24,8 @@ per round, and the first of those, "cold" after other work, is reported beside t
      of both (`bench_solver.true_endpoint_error`: 256-node Gauss-Legendre in float64).
   4. jacobians=True (100 states) against the plain call.
   5. The Engine: 64 concurrent asyncio callers sending 1-goal requests, batched vs
-     max_batch_rows=1, and one caller alone, with the default thread placement and with
-     colocate_threads=True.
+     max_batch_rows=1, and one caller alone: as `trajgen serve` runs it by default (uvloop where
+     installed, threads placed by the OS), with colocate_threads=True, and on asyncio's own loop.
   6. Peak RSS and cold start-up time (load + warm-up of every bucket) in a fresh subprocess.
 
 Per-call figures are the median of the warm calls ("Hz" = 1 / median); the best call and the
@@ -63,6 +63,7 @@ from bench_solver import (  # noqa: E402
 )
 
 from trajgen.engine.batcher import BatcherConfig  # noqa: E402  (no JAX backend starts here)
+from trajgen.limits import DEFAULT_COLOCATE_THREADS, DEFAULT_EVENT_LOOP  # noqa: E402
 
 SECTION = "## Planner: the paper's benchmark, dense vs sparse, network vs solver, batching"
 
@@ -79,6 +80,11 @@ CALLERS = 64
 ENGINE_TIMEOUT_S = 30.0  # generous: the comparison is throughput, not admission control
 ENGINE_MAX_DELAY_S = BatcherConfig.max_delay_s  # the default
 ENGINE_MAX_BATCH_ROWS = 512
+# Engine setups, name suffix -> (event loop, colocate_threads): as `trajgen serve` runs by default,
+# then with each of those two settings changed.
+SETUPS = {"": (DEFAULT_EVENT_LOOP, DEFAULT_COLOCATE_THREADS),
+          " colocated": (DEFAULT_EVENT_LOOP, True),
+          " asyncio": ("asyncio", DEFAULT_COLOCATE_THREADS)}
 
 KERNELS_NATIVE = ("the native CPU kernels (`trajgen.native`: the sparse network and the sampled "
                   "states as XLA custom calls)")
@@ -325,17 +331,18 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
 
 def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
     """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1, and one caller
-    alone, each with the engine's threads placed as by default and colocated on one CPU
-    (`colocate_threads`).
+    alone, in three setups (SETUPS): as `trajgen serve` runs by default, with the engine's threads
+    colocated on one CPU (`colocate_threads`), and on asyncio's own event loop.
 
-    The six engines (three loads, two placements) take turns on one event loop: `engine_rounds`
-    rounds, each running, for each placement, a batched round (`requests` per caller), a
-    max_batch_rows=1 round (`single_requests` per caller, sized to last about as long) and one
-    caller's `lone_requests`, so all see the same machine.
-    The engines of a placement are started for their turn (the pin is the loop thread's, so the
-    two placements cannot run at once) and warmed by 2 untimed requests per caller. goals/s is
-    the median round's; latencies are pooled over the rounds.
+    The nine engines (three loads, three setups) take turns: `engine_rounds` rounds, each
+    running, for each setup, a batched round (`requests` per caller), a max_batch_rows=1 round
+    (`single_requests` per caller, sized to last about as long) and one caller's
+    `lone_requests`, so all see the same machine. A setup's engines run on a new event loop of
+    its kind for its turn (and the pin is the loop thread's, so setups cannot run at once), and
+    are warmed by 2 untimed requests per caller. goals/s is the median round's; latencies are
+    pooled over the rounds.
     """
+    from trajgen.engine import loops
     from trajgen.engine.engine import Engine
     from trajgen.engine.planner import Variant
     from trajgen.errors import TrajgenError
@@ -348,56 +355,54 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
     loads = {"batched": (batched, CALLERS, reps["requests"]),
              "single": (single, CALLERS, reps["single_requests"]),
              "lone": (batched, 1, reps["lone_requests"])}
-    placements = {"": False, " colocated": True}  # name suffix -> colocate_threads
+    figures = {name + suffix: {"rates": [], "latencies": [], "errors": 0, "batch_rows": [],
+                               "compute_ms": [], "batches": 0, "wall_s": 0.0}
+               for suffix in SETUPS for name in loads}
 
-    async def rounds() -> dict:
-        figures = {name + suffix: {"rates": [], "latencies": [], "errors": 0, "batch_rows": [],
-                                   "compute_ms": [], "batches": 0, "wall_s": 0.0}
-                   for suffix in placements for name in loads}
-
-        async def caller(engine: Engine, c: int, count: int, into: dict | None) -> None:
-            for i in range(count):
-                row = goals[(c * count + i) % len(goals)][None]
-                t0 = time.perf_counter()
-                try:
-                    _, timing = await engine.generate(row, variant, timeout_s=ENGINE_TIMEOUT_S)
-                except TrajgenError:
-                    if into is not None:
-                        into["errors"] += 1
-                    continue
+    async def caller(engine: Engine, c: int, count: int, into: dict | None) -> None:
+        for i in range(count):
+            row = goals[(c * count + i) % len(goals)][None]
+            t0 = time.perf_counter()
+            try:
+                _, timing = await engine.generate(row, variant, timeout_s=ENGINE_TIMEOUT_S)
+            except TrajgenError:
                 if into is not None:
-                    into["latencies"].append(time.perf_counter() - t0)
-                    into["batch_rows"].append(timing.batch_rows)
-                    into["compute_ms"].append(timing.compute_ms)
+                    into["errors"] += 1
+                continue
+            if into is not None:
+                into["latencies"].append(time.perf_counter() - t0)
+                into["batch_rows"].append(timing.batch_rows)
+                into["compute_ms"].append(timing.compute_ms)
 
-        for _ in range(reps["engine_rounds"]):
-            for suffix, colocate in placements.items():
-                engines = {name: Engine(planner, config, warmup_variants=(variant,),
-                                        colocate_threads=colocate)
-                           for name, (config, _, _) in loads.items()}
-                for engine in engines.values():
-                    await engine.start()
-                try:
-                    for name, engine in engines.items():
-                        f = figures[name + suffix]
-                        _, callers, count = loads[name]
-                        await asyncio.gather(*(caller(engine, c, 2, None) for c in range(callers)))
-                        batches_before = engine.batcher.stats().batches
-                        done_before = len(f["latencies"])
-                        t0 = time.perf_counter()
-                        await asyncio.gather(*(caller(engine, c, count, f)
-                                               for c in range(callers)))
-                        wall = time.perf_counter() - t0
-                        f["rates"].append((len(f["latencies"]) - done_before) / wall)
-                        f["batches"] += engine.batcher.stats().batches - batches_before
-                        f["wall_s"] += wall
-                finally:
-                    for engine in engines.values():
-                        await engine.stop()
-        return figures
+    async def turn(suffix: str, colocate: bool) -> None:
+        engines = {name: Engine(planner, config, warmup_variants=(variant,),
+                                colocate_threads=colocate)
+                   for name, (config, _, _) in loads.items()}
+        for engine in engines.values():
+            await engine.start()
+        try:
+            for name, engine in engines.items():
+                f = figures[name + suffix]
+                _, callers, count = loads[name]
+                await asyncio.gather(*(caller(engine, c, 2, None) for c in range(callers)))
+                batches_before = engine.batcher.stats().batches
+                done_before = len(f["latencies"])
+                t0 = time.perf_counter()
+                await asyncio.gather(*(caller(engine, c, count, f) for c in range(callers)))
+                wall = time.perf_counter() - t0
+                f["rates"].append((len(f["latencies"]) - done_before) / wall)
+                f["batches"] += engine.batcher.stats().batches - batches_before
+                f["wall_s"] += wall
+        finally:
+            for engine in engines.values():
+                await engine.stop()
+
+    for _ in range(reps["engine_rounds"]):
+        for suffix, (event_loop, colocate) in SETUPS.items():
+            loops.run(turn(suffix, colocate), event_loop)
 
     out = {}
-    for name, f in asyncio.run(rounds()).items():
+    for name, f in figures.items():
         lat = np.array(f["latencies"])
         out[name] = {
             "goals_per_s": float(np.median(f["rates"])), "rates": f["rates"],
@@ -410,7 +415,8 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
             # (batches are all about the same size).
             "batch_ms": float(np.mean(f["compute_ms"])),
             "device_busy": f["batches"] * float(np.mean(f["compute_ms"])) / 1e3 / f["wall_s"]}
-    for suffix in placements:
+    out["event_loop"] = loops.resolve(DEFAULT_EVENT_LOOP)
+    for suffix in SETUPS:
         out["round_ratios" + suffix] = [b / s for b, s in zip(out["batched" + suffix]["rates"],
                                                                out["single" + suffix]["rates"])]
     return out
@@ -534,11 +540,15 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
          verdict(jacobian_cost <= TARGET_JACOBIAN_COST)),
     ]
     b, s = e["batched"], e["single"]
-    for key, label in (("batched", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}"),
+    event_loop = e["event_loop"]
+    for key, label in (("batched", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}, {event_loop} loop"),
                        ("single", "max_batch_rows=1"),
                        ("batched colocated", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}, "
                                             "colocate_threads=True"),
-                       ("single colocated", "max_batch_rows=1, colocate_threads=True")):
+                       ("single colocated", "max_batch_rows=1, colocate_threads=True"),
+                       ("batched asyncio", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}, asyncio's "
+                                           "own event loop"),
+                       ("single asyncio", "max_batch_rows=1, asyncio's own event loop")):
         x = e[key]
         rows.append((f"5. Engine, {CALLERS} callers x 1-goal requests, {label}"
                      if key == "batched" else f"   Engine, same load, {label}",
@@ -547,16 +557,17 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
                      f"{x['batches']:,} batches, mean {x['mean_batch_rows']:.1f} rows and "
                      f"{x['batch_ms']:.2f} ms device time each; device busy "
                      f"{100 * x['device_busy']:.0f} % of the wall time", "", ""))
-    lone, lone_c = e["lone"], e["lone colocated"]
+    lone, lone_c, lone_a = e["lone"], e["lone colocated"], e["lone asyncio"]
     rows.append(("   Engine, one caller x 1-goal requests (latency at light load), "
                  f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}",
                  f"p50 {lone['p50_ms']:.3f} ms, p99 {lone['p99_ms']:.3f} ms; colocate_threads=True: "
-                 f"p50 {lone_c['p50_ms']:.3f} ms, p99 {lone_c['p99_ms']:.3f} ms; "
+                 f"p50 {lone_c['p50_ms']:.3f} ms, p99 {lone_c['p99_ms']:.3f} ms; asyncio's loop: "
+                 f"p50 {lone_a['p50_ms']:.3f} ms, p99 {lone_a['p99_ms']:.3f} ms; "
                  f"{lone['requests']:,} requests each", "", ""))
     rows.append(("   one 1-goal call alone (`run_bucket`, 1-row bucket, outside the engine)",
                  timing_cell(r["one_goal"]), "", ""))
     ratios = e["round_ratios"]
-    rows.append(("   throughput ratio batched / max_batch_rows=1 (default placement)",
+    rows.append(("   throughput ratio batched / max_batch_rows=1 (as served by default)",
                  f"{b['goals_per_s'] / s['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
                  f"{max(ratios):.1f}x)", f">= {TARGET_BATCHING:.0f}x",
                  verdict(b["goals_per_s"] / s["goals_per_s"] >= TARGET_BATCHING)))
@@ -567,6 +578,13 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
     rows.append(("   colocated / default placement",
                  f"batched {bc['goals_per_s'] / b['goals_per_s']:.2f}x, max_batch_rows=1 "
                  f"{sc['goals_per_s'] / s['goals_per_s']:.2f}x", "", ""))
+    ba, sa, ratios = e["batched asyncio"], e["single asyncio"], e["round_ratios asyncio"]
+    rows.append(("   the same ratio, asyncio's own event loop",
+                 f"{ba['goals_per_s'] / sa['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
+                 f"{max(ratios):.1f}x)", "", ""))
+    rows.append((f"   {event_loop} / asyncio's own event loop",
+                 f"batched {b['goals_per_s'] / ba['goals_per_s']:.2f}x, max_batch_rows=1 "
+                 f"{s['goals_per_s'] / sa['goals_per_s']:.2f}x", "", ""))
     rows += [
         ("6. cold start (fresh process): `Planner.load()` + warm-up of every bucket "
          f"{tuple(cold['buckets'])}",
@@ -717,10 +735,11 @@ docstring gives the method).
       f"{kk}: max {v['error_max']:.1e}" for kk, v in r['refine'].items())}).
 - Engine: {CALLERS} asyncio tasks, each sending sequential 1-goal requests
   (Variant(num_samples={NUM_SAMPLES})), all at once, after an untimed round of 2 each. The
-  engines run on one event loop and take turns: {reps['engine_rounds']} rounds, each, first with
-  the default thread placement and then with colocate_threads=True (the loop and device threads
-  pinned to one CPU; each placement's engines are started for its turn), {reps['requests']}
-  requests per caller batched, then {reps['single_requests']} per caller with
+  engines take turns: {reps['engine_rounds']} rounds, each with three setups in turn: as
+  `trajgen serve` runs by default ({e['event_loop']} event loop, threads placed by the OS), with
+  colocate_threads=True (the loop and device threads pinned to one CPU), and on asyncio's own
+  event loop; each setup's engines are started on a new loop of its kind for its turn;
+  {reps['requests']} requests per caller batched, then {reps['single_requests']} per caller with
   max_batch_rows=1, then one caller alone sending {reps['lone_requests']} (the latency of a
   lightly loaded engine); goals/s is the median round's (over the round's wall time); latency
   per request as the caller sees it, over all rounds.

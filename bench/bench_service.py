@@ -7,8 +7,9 @@ states per trajectory. REST uses one httpx.AsyncClient (JSON, decoded with orjso
 500-goal response, where the standard library's json takes 28 ms); gRPC one grpc.aio channel with
 the generated stub, with states packed per trajectory and as one float32 bytes field
 (states_encoding FLOAT32_LE). The in-process figure is `Engine.generate` in this process with the
-same batcher settings, callers and goals. Reported: requests/s, goals/s, p50 and p99 latency (ms).
-Client and server share the machine: on a 2-core box the client's own cost is part of the figure.
+same batcher settings, callers and goals. This process runs on the event loop `trajgen serve` uses
+by default (`trajgen.engine.loops`: uvloop where installed). Reported: requests/s, goals/s, p50
+and p99 latency (ms). Client and server share the machine: on a 2-core box the client's own cost is part of the figure.
 
 Each path's rate is also given as a share of the in-process rate for the same request size and
 callers; the target of the service issue is gRPC 500-goal requests with states at >= 50 %.
@@ -36,6 +37,7 @@ import orjson
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
 import bench_solver  # noqa: E402  (machine description, source revision, doc writing)
 
+from trajgen.engine import loops
 from trajgen.engine.engine import Engine
 from trajgen.engine.planner import Planner, Variant, set_cpu_async_dispatch
 from trajgen.transports.proto.trajgen.v1 import trajgen_pb2 as pb
@@ -157,7 +159,8 @@ def _report(rows: list[dict], seconds: float, started: str, took: float) -> str:
              "model, 100 states per trajectory) against `Engine.generate` in the client's own "
              "process, in one run (the docstring of `bench/bench_service.py` gives the method). "
              "Client and server share the machine's cores, so the client's decoding is in the "
-             "served figures (REST JSON decoded with orjson).", "",
+             "served figures (REST JSON decoded with orjson). Server, clients and the in-process "
+             f"engine all run on the {loops.resolve()} event loop (`trajgen serve`'s default).", "",
              f"- Command: `{bench_solver.command_line()}`",
              f"- Date: {started}; the whole run took {took:.0f} s; {seconds:g} s per cell",
              f"- Source: {bench_solver.source_revision()}",
@@ -204,8 +207,9 @@ def main() -> None:
         http_port, grpc_port = re.search(r":(\d+), gRPC on [\d.]+:(\d+)", line).groups()
         while "ready" not in server.stderr.readline():
             pass
-        rows = asyncio.run(_bench(f"http://127.0.0.1:{http_port}", f"127.0.0.1:{grpc_port}",
-                                  args.seconds, args.sizes, args.clients))
+        # on the event loop the server runs on by default, like the in-process baseline
+        rows = loops.run(_bench(f"http://127.0.0.1:{http_port}", f"127.0.0.1:{grpc_port}",
+                                args.seconds, args.sizes, args.clients))
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)

@@ -79,6 +79,22 @@ def test_serve_takes_its_switches_from_flag_or_environment(monkeypatch, flag, fi
     assert setting(f"--no-{flag}") is False
 
 
+def test_serve_takes_its_event_loop_from_flag_or_environment(monkeypatch):
+    from trajgen.cli import _serve_overrides, build_parser
+    from trajgen.config import Settings
+
+    def event_loop(*argv: str) -> str:
+        return Settings(**_serve_overrides(build_parser().parse_args(["serve", *argv]))).event_loop
+
+    assert event_loop() == "auto"
+    assert event_loop("--event-loop", "asyncio") == "asyncio"
+    monkeypatch.setenv("TRAJGEN_EVENT_LOOP", "uvloop")
+    assert event_loop() == "uvloop"
+    assert event_loop("--event-loop", "auto") == "auto"  # the flag over the environment
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--event-loop", "trio"])
+
+
 def test_the_cpu_dispatch_mode_takes_effect_only_before_jax_starts():
     # In a fresh process: set before the backend starts, it holds; once the backend runs, a
     # request for the other mode changes nothing and says so.

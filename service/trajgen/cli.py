@@ -10,6 +10,7 @@ from pathlib import Path
 from trajgen.errors import InvalidRequest, TrajgenError
 from trajgen.limits import (
     DEFAULT_NUM_SAMPLES,
+    EVENT_LOOP_CHOICES,
     KERNEL_CHOICES,
     SOLVER_MAX_ITERATIONS,
     SOLVER_TOLERANCE,
@@ -151,7 +152,7 @@ def _serve_overrides(args: argparse.Namespace) -> dict:
     for flag, key in (("host", "host"), ("model", "model"), ("drain_grace_s", "drain_grace_s"),
                       ("compile_cache_dir", "compile_cache_dir"), ("kernels", "kernels"),
                       ("cpu_async_dispatch", "cpu_async_dispatch"),
-                      ("colocate_threads", "colocate_threads")):
+                      ("colocate_threads", "colocate_threads"), ("event_loop", "event_loop")):
         if getattr(args, flag) is not None:
             out[key] = getattr(args, flag)
     groups = {"http": {"port": args.http_port, "cors_origins": args.cors_origin},
@@ -173,6 +174,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from trajgen.config import Settings
+    from trajgen.engine import loops
     from trajgen.engine.planner import Planner, set_cpu_async_dispatch
     from trajgen.transports.service import Ports, run_service
 
@@ -180,6 +182,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         settings = Settings(**_serve_overrides(args))
     except ValidationError as exc:
         raise InvalidRequest(f"bad settings: {exc}") from None
+    event_loop = loops.resolve(settings.event_loop)  # before loading: "uvloop" may be missing
     set_cpu_async_dispatch(settings.cpu_async_dispatch)  # before JAX starts its backend
     try:
         planner = Planner.load(settings.model, kernels=settings.kernels)
@@ -191,7 +194,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     def on_ports(ports: Ports, engine: object) -> None:
         engines.append(engine)
         print(f"trajgen serve: REST on http://{settings.host}:{ports.http}, gRPC on "
-              f"{settings.host}:{ports.grpc}; warming up", file=sys.stderr, flush=True)
+              f"{settings.host}:{ports.grpc} ({event_loop} event loop); warming up",
+              file=sys.stderr, flush=True)
 
     def on_ready() -> None:
         print("trajgen serve: ready", file=sys.stderr, flush=True)
@@ -203,7 +207,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, stop.set)
         await run_service(settings, planner, stop=stop, on_ports=on_ports, on_ready=on_ready)
 
-    asyncio.run(serve())
+    loops.run(serve(), event_loop)
     summary = f" ({_drain_summary(engines[0])})" if engines else ""
     print(f"trajgen serve: drained, exiting{summary}", file=sys.stderr, flush=True)
     return 0
@@ -299,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pin the event loop and the batcher's device thread to one CPU (Linux; "
                         "default off): faster for small requests where the process has its CPUs "
                         "to itself")
+    p.add_argument("--event-loop", choices=EVENT_LOOP_CHOICES,
+                   help="asyncio event loop: uvloop, asyncio's own, or auto (uvloop where "
+                        "installed; the default)")
     p.add_argument("--cors-origin", action="append", metavar="ORIGIN",
                    help="allow this origin (repeatable; default: CORS off)")
     p.set_defaults(run=_cmd_serve)

@@ -70,6 +70,9 @@ class Settings(BaseSettings):
     colocate_threads: bool = Field(
         limits.DEFAULT_COLOCATE_THREADS,
         description="pin the event loop and the device thread to one CPU (limits.py says why)")
+    event_loop: Literal[limits.EVENT_LOOP_CHOICES] = Field(  # type: ignore[valid-type]
+        limits.DEFAULT_EVENT_LOOP, description="asyncio event loop: auto (uvloop where installed), "
+                                               "uvloop or asyncio (limits.EVENT_LOOP_CHOICES)")
     http: HttpSettings = Field(default_factory=HttpSettings)
     grpc: GrpcSettings = Field(default_factory=GrpcSettings)
     batcher: BatcherSettings = Field(default_factory=BatcherSettings)

@@ -63,6 +63,13 @@ DEFAULT_CPU_ASYNC_DISPATCH = False
 # but a pin does not move when other work comes to its CPU (served on a 2-core machine shared with
 # its clients it was slower under load, docs/service.md): for processes with CPUs of their own.
 DEFAULT_COLOCATE_THREADS = False
+# The asyncio event loop `trajgen serve` runs on: "auto" = uvloop where it is installed (uvicorn's
+# standard extra brings it on Linux and macOS), else asyncio's own; "uvloop" = it or an error at
+# start-up; "asyncio" = the standard library's. uvloop schedules callbacks and wakes tasks in C:
+# served gRPC 1-goal requests at 16-64 callers +10-30 %, and the engine's batched path in process
+# +10-20 % (docs/benchmarks.md, docs/service.md).
+EVENT_LOOP_CHOICES: tuple[str, ...] = ("auto", "uvloop", "asyncio")
+DEFAULT_EVENT_LOOP = "auto"
 # Compiled planner variants kept at once (each holds one executable per bucket); the least
 # recently used one beyond this is dropped and compiles again on its next use.
 MAX_COMPILED_VARIANTS = 32

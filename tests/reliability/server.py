@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def main(argv: list[str]) -> None:
+    from trajgen.engine import loops
     from trajgen.engine.planner import Planner, set_cpu_async_dispatch
     from trajgen.transports.service import run_service
 
@@ -41,7 +42,7 @@ def main(argv: list[str]) -> None:
                               f"PORTS {ports.http} {ports.grpc}", flush=True),
                           on_ready=lambda: print("READY", flush=True))
 
-    asyncio.run(serve())
+    loops.run(serve(), settings.event_loop)  # as `trajgen serve` does
     print("DRAINED", flush=True)
 
 

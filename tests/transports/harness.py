@@ -7,6 +7,7 @@ import threading
 from typing import Any
 
 from trajgen.config import Settings
+from trajgen.engine import loops
 from trajgen.engine.engine import Engine
 from trajgen.engine.planner import Planner, Variant
 from trajgen.transports.service import Ports, run_service
@@ -54,7 +55,7 @@ class ServiceThread:
                               grpc=self.grpc)
 
         try:
-            asyncio.run(body())
+            loops.run(body(), self.settings.event_loop)  # as `trajgen serve` runs it
         except BaseException as exc:  # surfaced by start()
             self.error = exc
             self._listening.set()

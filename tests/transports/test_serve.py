@@ -13,6 +13,8 @@ import httpx
 import numpy as np
 import pytest
 
+from trajgen.engine import loops
+
 pytestmark = pytest.mark.timeout(180)
 
 REQUESTS = 6
@@ -39,7 +41,9 @@ def test_sigterm_drains_accepted_requests_and_exits_0():
          "--drain-grace-s", "30"],
         stderr=subprocess.PIPE, text=True)
     try:
-        ports = _read_line(process, r"http://127\.0\.0\.1:(\d+), gRPC on 127\.0\.0\.1:(\d+)", 60)
+        ports = _read_line(process, r"http://127\.0\.0\.1:(\d+), gRPC on 127\.0\.0\.1:(\d+) "
+                                    r"\((\w+) event loop\)", 60)
+        assert ports.group(3) == loops.resolve()  # uvloop where installed
         url = f"http://127.0.0.1:{ports.group(1)}"
         _read_line(process, r"ready", 150)
         assert httpx.get(url + "/readyz").status_code == 200

@@ -680,11 +680,19 @@ def test_services_hpa_pdb(rendered, name):
 
 
 def test_hpa_metric_is_exported_and_adapted():
-    engine_src = (ROOT / "service" / "trajgen" / "engine" / "engine.py").read_text()
-    assert re.search(r'Gauge\(\s*"trajgen_queue_rows"', engine_src), "the service exports it"
+    from prometheus_client import generate_latest
+
+    from trajgen.engine.metrics import EngineMetrics
+
+    # the series names an engine's registry exposes (the engine adds the queue gauge's function)
+    exposed = {line.split("{")[0].split(" ")[0]
+               for line in generate_latest(EngineMetrics().registry).decode().splitlines()
+               if line and not line.startswith("#")}
     values = yaml.safe_load((K8S / "monitoring" / "prometheus-adapter-values.yaml").read_text())
-    names = [rule["name"]["as"] for rule in values["rules"]["custom"]]
-    assert "trajgen_queue_rows" in names
+    rules = values["rules"]["custom"]
+    assert "trajgen_queue_rows" in [rule["name"]["as"] for rule in rules]
+    for rule in rules:  # every series the adapter reads is one the service exports
+        assert rule["seriesQuery"].split("{")[0] in exposed, rule["seriesQuery"]
 
 
 def test_lut_job_is_indexed_and_sharded(rendered):

@@ -66,8 +66,8 @@ DEFAULT_COLOCATE_THREADS = False
 # The asyncio event loop `trajgen serve` runs on: "auto" = uvloop where it is installed (uvicorn's
 # standard extra brings it on Linux and macOS), else asyncio's own; "uvloop" = it or an error at
 # start-up; "asyncio" = the standard library's. uvloop schedules callbacks and wakes tasks in C:
-# served gRPC 1-goal requests at 16-64 callers +10-30 %, and the engine's batched path in process
-# +10-20 % (docs/benchmarks.md, docs/service.md).
+# served gRPC 1-goal requests at 16-64 callers +15-30 %; in process the engine's batched 1-goal
+# path +5-10 % and its max_batch_rows=1 path +20 % (docs/service.md, docs/benchmarks.md).
 EVENT_LOOP_CHOICES: tuple[str, ...] = ("auto", "uvloop", "asyncio")
 DEFAULT_EVENT_LOOP = "auto"
 # Compiled planner variants kept at once (each holds one executable per bucket); the least

@@ -636,6 +636,13 @@ def reading(r: dict, e: dict) -> str:
         "difference is the handoff between CPUs (an idle CPU woken for each request runs cold). "
         "Both engines gain from colocation, the unbatched one most, so its batching ratio is "
         "lower.",
+        f"- On {e['event_loop']} against asyncio's own loop the batched path ran "
+        f"{b['goals_per_s'] / e['batched asyncio']['goals_per_s']:.2f}x and the max_batch_rows=1 "
+        f"path {e['single']['goals_per_s'] / e['single asyncio']['goals_per_s']:.2f}x as fast. "
+        "Both paths do the same work per request on the event loop (validation, queueing, a "
+        "future, a task woken); the unbatched one adds an execution and two handoffs between "
+        "threads per request. Making the shared work cheaper raises both rates, and the ratio "
+        "only as far as the batched path gains more.",
     ]
     return "\n".join(lines)
 

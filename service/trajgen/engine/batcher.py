@@ -509,7 +509,6 @@ class Batcher:
             )
         timeout = self._config.default_timeout_s if timeout_s is None else _check_timeout(timeout_s)
         level = _check_priority(priority)
-        hash(key)  # a TypeError here, before anything is queued
         loop = asyncio.get_running_loop()
         with self._lock:
             if self._state is not _State.RUNNING:
@@ -519,7 +518,7 @@ class Batcher:
                 )
             if loop is not self._loop:
                 raise RuntimeError("submit must run on the event loop that started the Batcher")
-            width = self._key_width.get(key)
+            width = self._key_width.get(key)  # an unhashable key raises here, before queueing
             if width is not None and width != rows_array.shape[1]:
                 raise InvalidRequest(  # they would share a batch, which needs one width
                     f"rows of this key have {width} columns, got {rows_array.shape[1]}",
@@ -527,7 +526,8 @@ class Batcher:
                 )
             now = time.monotonic()
             self._admit(rows, level, timeout, now)
-            self._key_width[key] = rows_array.shape[1]
+            if width is None:
+                self._key_width[key] = rows_array.shape[1]
             request = _Request(
                 goals=rows_array, rows=rows, key=key, priority=level, seq=self._seq, submitted_at=now,
                 timeout_s=timeout, deadline=now + timeout, future=loop.create_future(),

@@ -9,7 +9,8 @@ the generated stub, with states packed per trajectory and as one float32 bytes f
 (states_encoding FLOAT32_LE). The in-process figure is `Engine.generate` in this process with the
 same batcher settings, callers and goals. This process runs on the event loop `trajgen serve` uses
 by default (`trajgen.engine.loops`: uvloop where installed). Reported: requests/s, goals/s, p50
-and p99 latency (ms). Client and server share the machine: on a 2-core box the client's own cost is part of the figure.
+and p99 latency (ms). Client and server share the machine: on a 2-core box the client's own cost
+is part of the figure.
 
 Each path's rate is also given as a share of the in-process rate for the same request size and
 callers; the target of the service issue is gRPC 500-goal requests with states at >= 50 %.

@@ -529,8 +529,9 @@ class Batcher:
             if width is None:
                 self._key_width[key] = rows_array.shape[1]
             request = _Request(
-                goals=rows_array, rows=rows, key=key, priority=level, seq=self._seq, submitted_at=now,
-                timeout_s=timeout, deadline=now + timeout, future=loop.create_future(),
+                goals=rows_array, rows=rows, key=key, priority=level, seq=self._seq,
+                submitted_at=now, timeout_s=timeout, deadline=now + timeout,
+                future=loop.create_future(),
             )
             self._seq += 1
             self._enqueue(request, now)

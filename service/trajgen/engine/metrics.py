@@ -60,7 +60,7 @@ class RequestTally(Collector):
     updates take no lock; a scrape from another thread reads a snapshot that may lag by the
     request being counted. prometheus_client's Counter and Histogram take a lock per update and
     walk a histogram's buckets in Python: their four updates per answered request cost ~4 us,
-    about a sixth of a 1-goal request's event-loop time under load (docs/benchmarks.md, section 5).
+    about a sixth of a 1-goal request's event-loop time under load (docs/service.md, "GET /metrics").
     """
 
     def __init__(self) -> None:

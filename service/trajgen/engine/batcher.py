@@ -1,4 +1,9 @@
-"""Micro-batcher: a bounded, deadline-aware queue of goal rows in front of one device thread."""
+"""Micro-batcher: a bounded, deadline-aware queue of goal rows in front of one device thread.
+
+Batches are formed and settled on the event loop; the device thread only runs them. It never
+touches a request: each object a request is made of stays on the event loop's thread (and CPU),
+which under many small requests saves more than the queue bookkeeping costs there.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ import enum
 import heapq
 import math
 import numbers
+import queue
 import threading
 import time
 from collections.abc import Callable, Hashable, Mapping
@@ -39,7 +45,9 @@ JOIN_TIMEOUT_S = 1.0
 DEADLINE_HEAP_SLACK = 64
 
 
-_IDLE = object()  # Batcher._waiting_on: the device thread waits with nothing queued
+# Batches handed to the device thread and not yet settled: the running one and at most one more,
+# handed over only when it is full (see Batcher._dispatch).
+MAX_IN_FLIGHT = 2
 
 
 class Priority(enum.IntEnum):
@@ -65,16 +73,16 @@ class BatcherConfig:
 
     Attributes:
       max_batch_rows: goal rows per device execution (requests are split to fit).
-      max_delay_s: how long the device thread waits, after the oldest queued request arrived, for
-        more rows of the same key before it dispatches a batch that is not full; 0 (the default)
-        dispatches as soon as the device is free. Rows still share executions under load, as
+      max_delay_s: how long a batch that is not full waits, after its oldest request arrived,
+        for more rows of the same key before it is dispatched; 0 (the default) dispatches as
+        soon as the device is free. Rows still share executions under load, as
         they queue while the device works; a delay only holds a lone request back (in process
         on docs/benchmarks.md's machine, 1 ms took one caller's 1-goal requests from 0.45 ms to
         1.5 ms at the median and cut 16 callers' throughput by a third, without gaining at 64).
       max_queue_rows: bound of the queue in goal rows (not requests); beyond it, Overloaded.
       default_timeout_s: per-request deadline when the caller gives none, seconds.
-      stall_after_s: the device thread counts as stuck (stats().alive is False) when work is queued
-        or running and it has made no progress for this long; keep it above the slowest batch.
+      stall_after_s: the device thread counts as stuck (stats().alive is False) when it holds a
+        batch and has finished none for this long; keep it above the slowest batch.
     """
 
     max_batch_rows: int = 4096
@@ -141,7 +149,7 @@ class BatcherStats(NamedTuple):
       expired: requests that got DeadlineExceeded.
       cancelled: requests whose caller was cancelled.
       failed_batches: run_batch calls that raised or returned a malformed output.
-      alive: the device thread runs and made progress within stall_after_s while work was waiting.
+      alive: the device thread runs and, holding a batch, finished one within stall_after_s.
       estimated_row_time_s: measured device seconds per goal row; None before the first batch.
     """
 
@@ -177,7 +185,11 @@ class _Outcome(enum.Enum):
 
 @dataclasses.dataclass(eq=False, slots=True)
 class _Request:
-    """One submit. Fields after `future` change under the batcher's lock only."""
+    """One submit. Fields after `future` change under the batcher's lock only.
+
+    `submit` passes the fields up to `future` by position: a call with nine keywords costs the
+    event loop 0.3 us more per request.
+    """
 
     goals: np.ndarray  # (n, 5) float32, the batcher's own copy
     rows: int  # n
@@ -190,7 +202,7 @@ class _Request:
     future: asyncio.Future[Result]
     next_row: int = 0  # rows handed to batches so far
     outcome: _Outcome | None = None
-    pieces: list[dict[str, np.ndarray]] = dataclasses.field(default_factory=list)
+    pieces: list[dict[str, np.ndarray]] | None = None  # of a split request, once rows ran
     rows_done: int = 0
     queue_s: float | None = None
     compute_s: float = 0.0
@@ -198,14 +210,35 @@ class _Request:
 
 
 # (request, start, stop, offset): rows start:stop of the request, placed at offset in a batch. A
-# plain tuple: the device thread makes one per request of every batch.
+# plain tuple: the event loop makes one per request of every batch.
 _Segment = tuple[_Request, int, int, int]
 
 
 class _Batch(NamedTuple):
+    """Rows handed to the device thread; formed and settled on the event loop."""
+
     key: Hashable
     segments: list[_Segment]
     rows: int
+    goals: np.ndarray  # (rows, w) float32: the segments' rows, in order
+
+
+class _Ran(NamedTuple):
+    """What the device thread hands back for a batch.
+
+    Attributes:
+      arrays: name -> `(rows, ...)` numpy copy of run_batch's output (empty when it failed).
+      padded_rows: rows executed, padding included.
+      error: the exception for the batch's requests, or None.
+      started: time.monotonic() when run_batch was called.
+      finished: time.monotonic() when its outputs were on the host.
+    """
+
+    arrays: dict[str, np.ndarray]
+    padded_rows: int
+    error: Exception | None
+    started: float
+    finished: float
 
 
 # (future, result, exception) to settle on the event loop.
@@ -221,25 +254,6 @@ def _settle_all(settlements: list[_Settlement]) -> None:
             future.set_exception(error)
         else:
             future.set_result(result)
-
-
-def _settle_whole(arrays: dict[str, np.ndarray],
-                  whole: list[tuple[asyncio.Future[Result], int, int, float]],
-                  compute_s: float, batch_rows: int) -> None:
-    """Runs on the event loop: resolve the futures of requests that ran in one piece of a batch.
-
-    Args:
-      arrays: the batch's outputs, each `(batch_rows, ...)`.
-      whole: (future, offset, rows, queue_s) of each request: its rows are offset:offset+rows.
-    The views are cut here rather than on the device thread: objects the event loop goes on
-    using are then made on its own CPU, not pulled across from the device thread's.
-    """
-    items = arrays.items()
-    for future, offset, rows, queue_s in whole:
-        if not future.done():
-            stop = offset + rows
-            future.set_result(Result({name: a[offset:stop] for name, a in items}, queue_s,
-                                     compute_s, batch_rows))
 
 
 def _clamp_retry_after(seconds: float) -> float:
@@ -336,11 +350,12 @@ def _batch_error(error: Exception, rows: int) -> Exception:
 
 def _assemble(request: _Request) -> Result:
     """Concatenate the pieces of a finished request, in row order."""
-    if len(request.pieces) == 1:
-        arrays = request.pieces[0]
+    pieces = request.pieces
+    assert pieces, "a finished split request has pieces"
+    if len(pieces) == 1:
+        arrays = pieces[0]
     else:
-        names = request.pieces[0].keys()
-        arrays = {name: np.concatenate([p[name] for p in request.pieces]) for name in names}
+        arrays = {name: np.concatenate([p[name] for p in pieces]) for name in pieces[0]}
     return Result(
         arrays=arrays,
         queue_s=request.queue_s if request.queue_s is not None else 0.0,
@@ -352,10 +367,19 @@ def _assemble(request: _Request) -> Result:
 class Batcher:
     """Coalesces goal rows of concurrent requests into batches run by one device thread.
 
-    The asyncio side (submit, stop) only takes the queue lock for bookkeeping; the device thread
-    never holds it while running a batch, and hands results back with loop.call_soon_threadsafe.
-    Queued work leaves the queue as soon as its caller gives up (deadline or cancellation), so a
-    storm of abandoned requests cannot clog it.
+    Everything but running a batch happens on the event loop: queueing, admission, deadlines,
+    forming a batch (its rows concatenated) and settling its requests. The device thread takes
+    batches from a queue, runs them and hands the outputs back with loop.call_soon_threadsafe, so
+    no lock guards the queue and no request object crosses to the device thread's CPU. Queued
+    work leaves the queue as soon as its caller gives up (deadline or cancellation), so a storm of
+    abandoned requests cannot clog it.
+
+    Dispatch: when the device is free, queued rows go at the end of the current loop iteration
+    (rows submitted in the same iteration share the batch; with max_delay_s > 0 a batch that is
+    not full waits for company up to that long). While it runs, only a full batch is handed over
+    behind it (MAX_IN_FLIGHT), so that the device does not wait for the loop between full
+    batches; a partial one waits for the device to finish, gathering the rows that arrive
+    meanwhile.
 
     Args:
       run_batch: the compiled computation; called only on the device thread.
@@ -367,14 +391,11 @@ class Batcher:
             raise TypeError("run_batch must be callable")
         self._run_batch = run_batch
         self._config = config
-        # Hot paths enter the lock itself: a Condition's __enter__ and __exit__ are Python calls.
-        self._lock = threading.Lock()
-        self._cond = threading.Condition(self._lock)
         self._state = _State.NEW
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._exited: asyncio.Event | None = None
-        self._drain_deadline = math.inf
+        self._drained: asyncio.Event | None = None  # set, while draining, once nothing is left
         # priority -> key -> requests in submit order; entries retired meanwhile are skipped lazily.
         self._queues: dict[Priority, dict[Hashable, collections.deque[_Request]]] = {
             p: {} for p in Priority
@@ -385,14 +406,15 @@ class Batcher:
         self._priority_rows = [0 for _ in Priority]
         self._key_rows: dict[Hashable, int] = {}
         self._key_width: dict[Hashable, int] = {}  # columns of the queued rows of each key
-        self._running: list[_Request] = []
-        self._running_rows = 0
-        self._running_since = 0.0
-        # What the device thread waits for on the condition, so that submit wakes it only when a
-        # new request can end the wait: _IDLE (nothing queued), the head request whose batching
-        # delay it sleeps out, or None (not waiting: it looks at the queue before it next waits).
-        self._waiting_on: _Request | object | None = None
-        self._progress_at = time.monotonic()
+        # To the device thread: batches, then None to make it exit.
+        self._inbox: queue.SimpleQueue[_Batch | None] = queue.SimpleQueue()
+        self._in_flight: collections.deque[_Batch] = collections.deque()  # handed over, unsettled
+        self._in_flight_rows = 0
+        self._running_since = 0.0  # when the device started on the oldest batch in flight (about)
+        self._dispatch_handle: asyncio.Handle | None = None  # _dispatch_soon, scheduled
+        self._delay_timer: asyncio.TimerHandle | None = None
+        self._delay_until = math.inf
+        self._progress_at = time.monotonic()  # last hand-over to an idle device, or settled batch
         self._timings: collections.deque[tuple[float, int]] = collections.deque()
         self._timed_s = 0.0
         self._timed_rows = 0
@@ -414,20 +436,19 @@ class Batcher:
     async def start(self) -> None:
         """Start the device thread on the running event loop; a second call does nothing."""
         loop = asyncio.get_running_loop()
-        with self._lock:
-            if self._state is _State.RUNNING:
-                if loop is not self._loop:
-                    raise RuntimeError("Batcher was started on another event loop")
-                return
-            if self._state is not _State.NEW:
-                raise RuntimeError("a stopped Batcher cannot be started again")
-            self._loop = loop
-            self._exited = asyncio.Event()
-            self._thread = threading.Thread(
-                target=self._device_loop, name="trajgen-device", daemon=True
-            )
-            self._state = _State.RUNNING
-            self._progress_at = time.monotonic()
+        if self._state is _State.RUNNING:
+            if loop is not self._loop:
+                raise RuntimeError("Batcher was started on another event loop")
+            return
+        if self._state is not _State.NEW:
+            raise RuntimeError("a stopped Batcher cannot be started again")
+        self._loop = loop
+        self._exited = asyncio.Event()
+        self._drained = asyncio.Event()
+        self._thread = threading.Thread(target=self._device_loop, name="trajgen-device",
+                                        daemon=True)
+        self._state = _State.RUNNING
+        self._progress_at = time.monotonic()
         self._thread.start()
 
     async def stop(self, *, grace_s: float = 5.0) -> None:
@@ -438,38 +459,41 @@ class Batcher:
         """
         if not _is_real(grace_s) or grace_s < 0:
             raise ValueError("grace_s must be a finite number >= 0")
-        with self._lock:
-            if self._state is _State.NEW:
-                self._state = _State.STOPPED
-                return
-            if self._state is not _State.RUNNING:
-                return
-            self._state = _State.DRAINING
-            self._drain_deadline = time.monotonic() + grace_s
-            self._cond.notify_all()
-        assert self._exited is not None and self._thread is not None
-        try:
-            await asyncio.wait_for(self._exited.wait(), timeout=grace_s)
-        except TimeoutError:
-            pass
-        with self._lock:
+        if self._state is _State.NEW:
             self._state = _State.STOPPED
-            leftovers = [r for by_key in self._queues.values() for q in by_key.values() for r in q]
-            leftovers += self._running
-            error = NotReady("the batcher stopped before the request finished")
-            settlements: list[_Settlement] = [
-                (r.future, None, error) for r in leftovers if self._retire(r, _Outcome.STOPPED)
-            ]
-            for by_key in self._queues.values():
-                by_key.clear()
-            self._cond.notify_all()
-        _settle_all(settlements)
-        if self._sweep_timer is not None:
-            self._sweep_timer.cancel()
+            return
+        if self._state is not _State.RUNNING:
+            return
+        assert self._exited is not None and self._drained is not None and self._thread is not None
+        self._state = _State.DRAINING
+        self._dispatch()  # the batching delay no longer applies
+        if self._queued_rows or self._in_flight:
+            try:
+                await asyncio.wait_for(self._drained.wait(), timeout=grace_s)
+            except TimeoutError:
+                pass
+        self._state = _State.STOPPED
+        for handle in (self._dispatch_handle, self._delay_timer, self._sweep_timer):
+            if handle is not None:
+                handle.cancel()
+        leftovers = [r for by_key in self._queues.values() for q in by_key.values() for r in q]
+        leftovers += [segment[0] for batch in self._in_flight for segment in batch.segments]
+        error = NotReady("the batcher stopped before the request finished")
+        _settle_all([(r.future, None, error) for r in leftovers
+                     if self._retire(r, _Outcome.STOPPED)])
+        for by_key in self._queues.values():
+            by_key.clear()
+        drained = not self._in_flight
+        self._in_flight.clear()
+        self._in_flight_rows = 0
         self._deadlines.clear()
-        if self._exited.is_set():
+        self._inbox.put(None)  # behind any batch handed over: the thread exits after it
+        if drained:  # otherwise it is still inside run_batch; a daemon, it exits when that returns
+            try:
+                await asyncio.wait_for(self._exited.wait(), timeout=JOIN_TIMEOUT_S)
+            except TimeoutError:
+                return
             self._thread.join(timeout=JOIN_TIMEOUT_S)
-        # Otherwise the thread is still inside run_batch; a daemon, it exits when that returns.
 
     # ---------------------------------------------------------------- submit
 
@@ -510,33 +534,29 @@ class Batcher:
         timeout = self._config.default_timeout_s if timeout_s is None else _check_timeout(timeout_s)
         level = _check_priority(priority)
         loop = asyncio.get_running_loop()
-        with self._lock:
-            if self._state is not _State.RUNNING:
-                raise NotReady(
-                    "the batcher is not started" if self._state is _State.NEW
-                    else "the batcher is stopping"
-                )
-            if loop is not self._loop:
-                raise RuntimeError("submit must run on the event loop that started the Batcher")
-            width = self._key_width.get(key)  # an unhashable key raises here, before queueing
-            if width is not None and width != rows_array.shape[1]:
-                raise InvalidRequest(  # they would share a batch, which needs one width
-                    f"rows of this key have {width} columns, got {rows_array.shape[1]}",
-                    field="goals",
-                )
-            now = time.monotonic()
-            self._admit(rows, level, timeout, now)
-            if width is None:
-                self._key_width[key] = rows_array.shape[1]
-            request = _Request(
-                goals=rows_array, rows=rows, key=key, priority=level, seq=self._seq,
-                submitted_at=now, timeout_s=timeout, deadline=now + timeout,
-                future=loop.create_future(),
+        if self._state is not _State.RUNNING:
+            raise NotReady(
+                "the batcher is not started" if self._state is _State.NEW
+                else "the batcher is stopping"
             )
-            self._seq += 1
-            self._enqueue(request, now)
-            if self._wakes_device(request):
-                self._cond.notify()
+        if loop is not self._loop:
+            raise RuntimeError("submit must run on the event loop that started the Batcher")
+        width = self._key_width.get(key)  # an unhashable key raises here, before queueing
+        if width is not None and width != rows_array.shape[1]:
+            raise InvalidRequest(  # they would share a batch, which needs one width
+                f"rows of this key have {width} columns, got {rows_array.shape[1]}",
+                field="goals",
+            )
+        now = time.monotonic()
+        self._admit(rows, level, timeout, now)
+        if width is None:
+            self._key_width[key] = rows_array.shape[1]
+        request = _Request(rows_array, rows, key, level, self._seq, now, timeout, now + timeout,
+                           loop.create_future())
+        self._seq += 1
+        self._enqueue(request)
+        if self._dispatch_handle is None and len(self._in_flight) < MAX_IN_FLIGHT:
+            self._dispatch_handle = loop.call_soon(self._dispatch_soon)
         # Its deadline withdraws it (`_expire`, from `_sweep`); a caller that gives up withdraws
         # it at once. (Awaited here rather than in a helper coroutine: one frame less per request.)
         future = request.future
@@ -544,9 +564,8 @@ class Batcher:
         try:
             return await future
         except asyncio.CancelledError:
-            with self._lock:
-                if self._retire(request, _Outcome.CANCELLED):
-                    self._cancelled += 1
+            if self._retire(request, _Outcome.CANCELLED):
+                self._cancelled += 1
             if future.done() and not future.cancelled():
                 future.exception()  # settled just now; mark it retrieved so nothing warns
             future.cancel()
@@ -555,25 +574,8 @@ class Batcher:
             self._waiters -= 1
             watch[2] = None  # the heap no longer holds the request, nor its result
 
-    def _wakes_device(self, request: _Request) -> bool:
-        """Whether the device thread's wait can end with this request queued. Under the lock.
-
-        Sleeping out the head's batching delay, it only needs waking when the request comes
-        before the head (a higher priority) or fills the head's batch. Notifying on every
-        submit would wake it once per request, each time taking the lock and the GIL from the
-        event loop, which under many small requests costs more than the batching saves.
-        """
-        head = self._waiting_on
-        if head is None:
-            return False
-        if head is _IDLE:
-            return True
-        return (request.priority < head.priority
-                or (request.key == head.key
-                    and self._key_rows.get(head.key, 0) >= self._config.max_batch_rows))
-
     def _admit(self, rows: int, priority: Priority, timeout_s: float, now: float) -> None:
-        """Raise Overloaded if the request does not fit or cannot finish in time. Under the lock."""
+        """Raise Overloaded if the request does not fit or cannot finish in time."""
         limit = self._config.max_queue_rows
         row_time = self._row_time()
         if self._queued_rows + rows > limit:
@@ -588,12 +590,13 @@ class Batcher:
         if row_time is None:
             return  # nothing measured yet: no estimate, admit
         # Rows dispatched before this one: queued rows of its priority or higher, then its own,
-        # after what is left of the running batch. With its own rows it is the time to finish.
+        # after what is left of the batches in flight. With its own rows it is the time to finish.
         ahead = sum(self._priority_rows[: priority + 1])
-        running_left = 0.0
-        if self._running_rows:
-            running_left = max(0.0, self._running_rows * row_time - (now - self._running_since))
-        wait_s = (ahead + rows) * row_time + running_left
+        in_flight_left = 0.0
+        if self._in_flight_rows:
+            in_flight_left = max(0.0, self._in_flight_rows * row_time
+                                 - (now - self._running_since))
+        wait_s = (ahead + rows) * row_time + in_flight_left
         if wait_s > timeout_s:
             self._rejected += 1
             raise Overloaded(
@@ -601,19 +604,17 @@ class Batcher:
                 retry_after_s=_clamp_retry_after(wait_s - timeout_s),
             )
 
-    def _enqueue(self, request: _Request, now: float) -> None:
-        """Append to its queue and count its rows. Under the lock."""
-        if self._queued_rows == 0 and not self._running:
-            self._progress_at = now  # the stall clock starts when idle work arrives
+    def _enqueue(self, request: _Request) -> None:
+        """Append to its queue and count its rows."""
         by_key = self._queues[request.priority]
-        queue = by_key.get(request.key)
-        if queue is None:
-            queue = by_key[request.key] = collections.deque()
-        queue.append(request)
+        queue_ = by_key.get(request.key)
+        if queue_ is None:
+            queue_ = by_key[request.key] = collections.deque()
+        queue_.append(request)
         self._count_queued(request.priority, request.key, request.rows)
         self._queued_requests += 1
 
-    # ------------------------------------------------- deadlines (on the event loop, no lock)
+    # ------------------------------------------------- deadlines (on the event loop)
     #
     # One timer for all waiting requests, armed at the earliest deadline of a heap of
     # [deadline, seq, request] entries, instead of a timer handle per request: asyncio orders its
@@ -657,17 +658,15 @@ class Batcher:
             self._arm_sweep(deadlines[0][0])
 
     def _expire(self, request: _Request) -> None:
-        """On the event loop at the request's deadline: fail it unless it already finished (then
-        its settlement is on the way, DeadlineExceeded included when the device thread dropped it)."""
-        with self._lock:
-            expired_now = self._retire(request, _Outcome.EXPIRED)
-            if expired_now:
-                self._expired += 1
-        if expired_now and not request.future.done():
-            request.future.set_exception(DeadlineExceeded(
-                f"the request did not finish within its deadline of {request.timeout_s:.3g} s"))
+        """At the request's deadline: fail it unless it already finished. Queued, it leaves the
+        queue; in flight, its rows still run and their results are discarded."""
+        if self._retire(request, _Outcome.EXPIRED):
+            self._expired += 1
+            if not request.future.done():
+                request.future.set_exception(DeadlineExceeded(
+                    f"the request did not finish within its deadline of {request.timeout_s:.3g} s"))
 
-    # ---------------------------------------------------------------- bookkeeping (under the lock)
+    # ---------------------------------------------------------------- bookkeeping
 
     def _count_queued(self, priority: Priority, key: Hashable, rows: int) -> None:
         """Add `rows` (negative to remove) to the queued-row counters of a priority and key."""
@@ -709,13 +708,13 @@ class Batcher:
             by_key = self._queues[level]
             best: _Request | None = None
             for key in list(by_key):
-                queue = by_key[key]
-                while queue and queue[0].outcome is not None:
-                    queue.popleft()
-                if not queue:
+                queue_ = by_key[key]
+                while queue_ and queue_[0].outcome is not None:
+                    queue_.popleft()
+                if not queue_:
                     del by_key[key]
-                elif best is None or queue[0].seq < best.seq:
-                    best = queue[0]
+                elif best is None or queue_[0].seq < best.seq:
+                    best = queue_[0]
             if best is not None:
                 return best
         return None
@@ -731,12 +730,12 @@ class Batcher:
         expired: list[_Settlement] = []
         offset = 0
         for level in Priority:
-            queue = self._queues[level].get(key)
+            queue_ = self._queues[level].get(key)
             taken = 0  # rows of this level, counted out of the queue once
-            while queue and budget:
-                request = queue[0]
+            while queue_ and budget:
+                request = queue_[0]
                 if request.outcome is not None:
-                    queue.popleft()
+                    queue_.popleft()
                     continue
                 if now >= request.deadline:
                     self._retire(request, _Outcome.EXPIRED)
@@ -746,7 +745,7 @@ class Batcher:
                         "was queued"
                     )
                     expired.append((request.future, None, error))
-                    queue.popleft()
+                    queue_.popleft()
                     continue
                 take = min(budget, request.rows - request.next_row)
                 start = request.next_row
@@ -757,12 +756,129 @@ class Batcher:
                 budget -= take
                 if request.next_row == request.rows:
                     self._queued_requests -= 1
-                    queue.popleft()
+                    queue_.popleft()
             if taken:
                 self._count_queued(level, key, -taken)
-            if queue is not None and not queue:
+            if queue_ is not None and not queue_:
                 del self._queues[level][key]
         return segments, expired
+
+    # ---------------------------------------------------------------- dispatch (event loop)
+
+    def _dispatch_soon(self) -> None:
+        """The end of the loop iteration in which rows were submitted: dispatch them."""
+        self._dispatch_handle = None
+        self._dispatch()
+
+    def _dispatch(self) -> None:
+        """Hand the device thread the batches it can take now (see the class docstring)."""
+        if self._state is _State.STOPPED:
+            return
+        max_rows = self._config.max_batch_rows
+        while len(self._in_flight) < MAX_IN_FLIGHT and self._queued_rows:
+            head = self._head()
+            if head is None:
+                return
+            full = self._key_rows.get(head.key, 0) >= max_rows
+            if self._in_flight and not full:
+                return  # after the running batch, with the rows that arrive meanwhile
+            now = time.monotonic()
+            due = head.submitted_at + self._config.max_delay_s
+            if now < due and not full and self._state is _State.RUNNING:
+                self._delay_until_due(due)
+                return
+            segments, expired = self._take(head.key, now)
+            if expired:
+                _settle_all(expired)
+            if not segments:
+                continue
+            if len(segments) == 1 and segments[0][2] - segments[0][1] == segments[0][0].rows:
+                goals = segments[0][0].goals  # one request, whole: its own array
+            else:
+                goals = np.concatenate([request.goals if stop - start == request.rows
+                                        else request.goals[start:stop]
+                                        for request, start, stop, _ in segments])
+            batch = _Batch(head.key, segments, goals.shape[0], goals)
+            if not self._in_flight:
+                self._running_since = self._progress_at = now
+            self._in_flight.append(batch)
+            self._in_flight_rows += batch.rows
+            self._inbox.put(batch)
+
+    def _delay_until_due(self, due: float) -> None:
+        """Dispatch again at `due`, the head's end of its batching delay (unless due sooner)."""
+        if self._delay_timer is not None:
+            if self._delay_until <= due:
+                return
+            self._delay_timer.cancel()
+        assert self._loop is not None
+        self._delay_until = due
+        self._delay_timer = self._loop.call_at(due, self._on_delay)
+
+    def _on_delay(self) -> None:
+        self._delay_timer, self._delay_until = None, math.inf
+        self._dispatch()
+
+    def _finish(self, batch: _Batch, ran: _Ran) -> None:
+        """On the event loop: settle the requests of a batch the device thread ran."""
+        if self._state is _State.STOPPED:
+            return  # its requests were failed with NotReady
+        in_flight = self._in_flight
+        assert in_flight and in_flight[0] is batch, "batches finish in the order handed over"
+        in_flight.popleft()
+        self._in_flight_rows -= batch.rows
+        self._running_since = self._progress_at = ran.finished
+        # The next batch first: the device works while the loop settles this one's requests.
+        if self._queued_rows:
+            self._dispatch()
+        compute_s = ran.finished - ran.started
+        error = ran.error
+        if error is not None:
+            self._failed_batches += 1
+            _settle_all([(request.future, None, error) for request, *_ in batch.segments
+                         if self._retire(request, _Outcome.FAILED)])
+        else:
+            self._batches += 1
+            self._rows += batch.rows
+            self._padded_rows += ran.padded_rows
+            self._record_timing(compute_s, batch.rows)
+            items = ran.arrays.items()
+            for request, start, stop, offset in batch.segments:
+                if request.outcome is not None:
+                    continue  # cancelled, expired or stopped meanwhile: discard
+                rows = stop - start
+                end = offset + rows
+                if rows == request.rows:  # in one piece: views of the batch's copy
+                    request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
+                    request.future.set_result(Result(
+                        {name: a[offset:end] for name, a in items},
+                        ran.started - request.submitted_at, compute_s, batch.rows))
+                    continue
+                if request.queue_s is None:
+                    request.queue_s = ran.started - request.submitted_at
+                request.compute_s += compute_s
+                request.batch_rows = max(request.batch_rows, batch.rows)
+                if request.pieces is None:
+                    request.pieces = []
+                request.pieces.append({name: a[offset:end] for name, a in items})
+                request.rows_done += rows
+                if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
+                    self._settle_split(request)
+        if self._state is _State.DRAINING and not self._queued_rows and not in_flight:
+            assert self._drained is not None
+            self._drained.set()
+
+    def _settle_split(self, request: _Request) -> None:
+        """Resolve a split request whose last rows ran: its pieces concatenated in row order."""
+        try:
+            result = _assemble(request)
+        except Exception as exc:  # pieces that do not concatenate: fail this request only
+            failure = RuntimeError(f"could not reassemble a split request: {exc!r}")
+            failure.__cause__ = exc
+            request.future.set_exception(failure)
+        else:
+            request.future.set_result(result)
+        request.pieces = None
 
     # ---------------------------------------------------------------- device thread
 
@@ -774,133 +890,26 @@ class Batcher:
         except RuntimeError:
             pass  # the loop is closed: nobody is waiting any more
 
-    def _should_exit(self, now: float) -> bool:
-        if self._state is _State.STOPPED:
-            return True
-        if self._state is _State.DRAINING:
-            return self._queued_rows == 0 or now >= self._drain_deadline
-        return False
-
-    def _wait_on(self, what: _Request | object, timeout: float | None = None) -> None:
-        """Wait on the condition, saying what for (see `_wakes_device`). Under the lock."""
-        self._waiting_on = what
-        try:
-            self._cond.wait(timeout=timeout)
-        finally:
-            self._waiting_on = None
-
-    def _next_batch(self) -> _Batch | None:
-        """Block until a batch is due and take it; None when the thread should exit."""
-        with self._lock:
-            while True:
-                now = time.monotonic()
-                if self._should_exit(now):
-                    return None
-                head = self._head()
-                if head is None:
-                    for by_key in self._queues.values():
-                        by_key.clear()  # nothing is queued, so only retired entries remain
-                    self._progress_at = now
-                    self._wait_on(_IDLE)
-                    continue
-                due = head.submitted_at + self._config.max_delay_s
-                full = self._key_rows.get(head.key, 0) >= self._config.max_batch_rows
-                if now < due and not full and self._state is _State.RUNNING:
-                    self._wait_on(head, timeout=due - now)
-                    continue
-                segments, expired = self._take(head.key, now)
-                if expired:
-                    self._post(_settle_all, expired)
-                if not segments:
-                    continue
-                self._running = [segment[0] for segment in segments]
-                _, start, stop, offset = segments[-1]
-                rows = offset + stop - start
-                self._running_rows = rows
-                self._running_since = now
-                self._progress_at = now
-                return _Batch(head.key, segments, rows)
-
-    def _execute(self, batch: _Batch) -> None:
-        """Run one batch and settle the requests it finished or failed."""
-        goals = np.concatenate([request.goals if stop - start == request.rows
-                                else request.goals[start:stop]
-                                for request, start, stop, _ in batch.segments])
+    def _run(self, batch: _Batch) -> _Ran:
+        """Device thread: run one batch; a failing batch fails only its own requests."""
         started = time.monotonic()
-        error: Exception | None = None
-        arrays: dict[str, np.ndarray] = {}
-        padded_rows = batch.rows
         try:
-            output = self._run_batch(goals, batch.key)
-        except Exception as exc:  # a failing batch fails only its own requests
-            error = _batch_error(exc, batch.rows)
-        else:
-            try:
-                arrays, padded_rows = _check_output(output, batch.rows)
-            except RuntimeError as exc:
-                error = exc
-        finished_at = time.monotonic()
-        compute_s = finished_at - started
-        # Copy the outputs now, once per array (run_batch may reuse its buffers next batch); each
-        # request gets views of its rows. A copy per request and array held the GIL, and so the
-        # event loop, for ~1 us each, which adds up under many small requests.
-        arrays = {name: a.copy() for name, a in arrays.items()}
-        settlements: list[_Settlement] = []
-        finished: list[_Request] = []  # split requests whose last rows ran here
-        whole: list[tuple[asyncio.Future[Result], int, int, float]] = []  # run in one piece
-        with self._lock:
-            self._running = []
-            self._running_rows = 0
-            self._progress_at = finished_at
-            if error is not None:
-                self._failed_batches += 1
-                for request, *_ in batch.segments:
-                    if self._retire(request, _Outcome.FAILED):
-                        settlements.append((request.future, None, error))
-            else:
-                self._batches += 1
-                self._rows += batch.rows
-                self._padded_rows += padded_rows
-                self._record_timing(compute_s, batch.rows)
-                for request, start, stop, offset in batch.segments:
-                    if request.outcome is not None:
-                        continue  # cancelled, expired or stopped meanwhile: discard
-                    rows = stop - start
-                    if rows == request.rows:
-                        request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
-                        whole.append((request.future, offset, rows,
-                                      started - request.submitted_at))
-                        continue
-                    piece = {name: a[offset : offset + rows] for name, a in arrays.items()}
-                    if request.queue_s is None:
-                        request.queue_s = started - request.submitted_at
-                    request.compute_s += compute_s
-                    request.batch_rows = max(request.batch_rows, batch.rows)
-                    request.pieces.append(piece)
-                    request.rows_done += rows
-                    if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
-                        finished.append(request)
-        for request in finished:
-            try:
-                settlements.append((request.future, _assemble(request), None))
-            except Exception as exc:  # pieces that do not concatenate: fail this request only
-                failure = RuntimeError(f"could not reassemble a split request: {exc!r}")
-                failure.__cause__ = exc
-                settlements.append((request.future, None, failure))
-            request.pieces = []
-        if settlements:
-            self._post(_settle_all, settlements)
-        if whole:
-            self._post(_settle_whole, arrays, whole, compute_s, batch.rows)
+            output = self._run_batch(batch.goals, batch.key)
+            # For jax outputs np.asarray is the device-to-host copy, so it is timed as device work.
+            arrays, padded_rows = _check_output(output, batch.rows)
+        except Exception as exc:
+            return _Ran({}, batch.rows, _batch_error(exc, batch.rows), started, time.monotonic())
+        finished = time.monotonic()
+        # Copy the outputs once per array (run_batch may reuse its buffers next batch); each
+        # request gets views of its rows, cut on the event loop.
+        return _Ran({name: a.copy() for name, a in arrays.items()}, padded_rows, None, started,
+                    finished)
 
     def _device_loop(self) -> None:
-        """Body of the device thread: take a batch, run it, repeat until stopped."""
+        """Body of the device thread: run the batches handed over until told to stop (None)."""
         try:
-            while True:
-                batch = self._next_batch()
-                if batch is None:
-                    return
-                self._execute(batch)
+            while (batch := self._inbox.get()) is not None:
+                self._post(self._finish, batch, self._run(batch))
         finally:
             if self._exited is not None:
                 self._post(self._exited.set)
@@ -909,26 +918,24 @@ class Batcher:
 
     @property
     def queued_rows(self) -> int:
-        """Goal rows waiting now (one read, no lock: for a gauge read at every scrape)."""
+        """Goal rows waiting now (one read: for a gauge read at every scrape, from any thread)."""
         return self._queued_rows
 
     def stats(self) -> BatcherStats:
-        """A consistent snapshot of queue depth, counters and health."""
-        with self._lock:
-            now = time.monotonic()
-            idle = self._queued_rows == 0 and not self._running
-            thread_ok = self._thread is not None and self._thread.is_alive()
-            progressing = idle or now - self._progress_at <= self._config.stall_after_s
-            return BatcherStats(
-                queued_rows=self._queued_rows,
-                queued_requests=self._queued_requests,
-                batches=self._batches,
-                rows=self._rows,
-                padded_rows=self._padded_rows,
-                rejected=self._rejected,
-                expired=self._expired,
-                cancelled=self._cancelled,
-                failed_batches=self._failed_batches,
-                alive=thread_ok and self._state is not _State.STOPPED and progressing,
-                estimated_row_time_s=self._row_time(),
-            )
+        """A snapshot of queue depth, counters and health (call it on the event loop)."""
+        now = time.monotonic()
+        thread_ok = self._thread is not None and self._thread.is_alive()
+        progressing = not self._in_flight or now - self._progress_at <= self._config.stall_after_s
+        return BatcherStats(
+            queued_rows=self._queued_rows,
+            queued_requests=self._queued_requests,
+            batches=self._batches,
+            rows=self._rows,
+            padded_rows=self._padded_rows,
+            rejected=self._rejected,
+            expired=self._expired,
+            cancelled=self._cancelled,
+            failed_batches=self._failed_batches,
+            alive=thread_ok and self._state is not _State.STOPPED and progressing,
+            estimated_row_time_s=self._row_time(),
+        )

@@ -622,8 +622,8 @@ def reading(r: dict, e: dict) -> str:
         "for 500 goals. The solver benchmark above times it on wide random goals instead.",
         f"- Batched, the device is busy {100 * b['device_busy']:.0f} % of the wall time "
         f"({b['batch_ms']:.2f} ms per {b['mean_batch_rows']:.0f}-row batch)"
-        + ("; the per-request Python path on the event loop (validation, submit, futures, "
-           "metrics), not the device, bounds the batched throughput."
+        + ("; the per-request Python path on the event loop (validation, queueing, forming and "
+           "settling the batch, futures, metrics), not the device, bounds the batched throughput."
            if b["device_busy"] < 0.5 else "."),
         f"- With max_batch_rows=1 each 1-goal request is an execution of its own: "
         f"{e['single']['batch_ms']:.2f} ms of device time in the engine, against "

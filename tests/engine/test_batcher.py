@@ -368,6 +368,44 @@ def test_zero_delay_dispatches_as_soon_as_the_device_is_free() -> None:
 
 
 @pytest.mark.timeout(30)
+def test_rows_submitted_together_share_a_batch_without_a_delay() -> None:
+    # With max_delay_s = 0 an idle device gets the rows at the end of the loop iteration in
+    # which they were submitted, so the requests of one iteration share one execution.
+    async def scenario() -> None:
+        device = SpiralDevice()
+        async with running(device, max_batch_rows=64, max_delay_s=0.0) as batcher:
+            requests = [goals_of(1) for _ in range(10)]
+            results = await asyncio.gather(*(batcher.submit(g, "k") for g in requests))
+        for goals, result in zip(requests, results):
+            assert_result_matches(result, goals)
+        assert device.batch_sizes() == [10]
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
+def test_only_a_full_batch_is_handed_over_behind_the_running_one() -> None:
+    async def scenario() -> None:
+        device = SpiralDevice(sleep_s=0.2)
+        async with running(device, max_batch_rows=4, max_delay_s=0.0) as batcher:
+            tasks = [asyncio.create_task(batcher.submit(goals_of(4), "k"))]
+            await wait_until_running(device)
+            tasks += [asyncio.create_task(batcher.submit(goals_of(1), "k")) for _ in range(2)]
+            await asyncio.sleep(0.01)
+            assert batcher.stats().queued_rows == 2  # not full: waits for the device
+            tasks.append(asyncio.create_task(batcher.submit(goals_of(2), "k")))
+            await asyncio.sleep(0.01)
+            assert batcher.stats().queued_rows == 0  # now full: handed over at once
+            tasks.append(asyncio.create_task(batcher.submit(goals_of(4), "k")))
+            await asyncio.sleep(0.01)
+            assert batcher.stats().queued_rows == 4  # full too, but two batches are in flight
+            await asyncio.gather(*tasks)
+        assert device.batch_sizes() == [4, 4, 4]
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
 def test_full_batch_does_not_wait_for_the_delay() -> None:
     async def scenario() -> None:
         device = SpiralDevice()
@@ -382,9 +420,9 @@ def test_full_batch_does_not_wait_for_the_delay() -> None:
 
 
 @pytest.mark.timeout(30)
-def test_rows_that_fill_the_waiting_batch_wake_the_device() -> None:
-    # The device thread sleeps out the head's delay and is woken only by a request that can end
-    # that wait: here the second request fills the batch, and other keys' rows do not wake it.
+def test_rows_that_fill_the_waiting_batch_dispatch_it() -> None:
+    # A batch sleeping out its head's delay goes early only when it fills: here the second
+    # request fills it; another key's full batch waits behind the older head.
     async def scenario() -> None:
         device = SpiralDevice()
         async with running(device, max_batch_rows=8, max_delay_s=10.0) as batcher:

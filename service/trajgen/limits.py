@@ -67,7 +67,7 @@ DEFAULT_COLOCATE_THREADS = False
 # standard extra brings it on Linux and macOS), else asyncio's own; "uvloop" = it or an error at
 # start-up; "asyncio" = the standard library's. uvloop schedules callbacks and wakes tasks in C:
 # served gRPC 1-goal requests at 16-64 callers +15-30 %; in process the engine's batched 1-goal
-# path +5-10 % and its max_batch_rows=1 path +20 % (docs/service.md, docs/benchmarks.md).
+# path +3-12 % and its max_batch_rows=1 path +25 % (docs/service.md, docs/benchmarks.md).
 EVENT_LOOP_CHOICES: tuple[str, ...] = ("auto", "uvloop", "asyncio")
 DEFAULT_EVENT_LOOP = "auto"
 # Compiled planner variants kept at once (each holds one executable per bucket); the least

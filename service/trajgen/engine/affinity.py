@@ -1,6 +1,6 @@
 """CPU affinity of the engine's threads: the event loop and the device thread on one CPU.
 
-Every request crosses from the event-loop thread to the batcher's device thread and back. On
+Every batch crosses from the event-loop thread to the batcher's device thread and back. On
 separate CPUs each crossing wakes an idle CPU, which then runs cold (on a virtual machine, a halted
 virtual CPU is woken by an interrupt through the hypervisor); on one CPU the thread that goes on
 is the one the CPU switches to. The two threads share the GIL, so they rarely ran at once anyway;

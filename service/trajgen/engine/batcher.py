@@ -14,10 +14,10 @@ import enum
 import heapq
 import math
 import numbers
-import queue
 import threading
 import time
 from collections.abc import Callable, Hashable, Mapping
+from queue import SimpleQueue
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -75,8 +75,8 @@ class BatcherConfig:
       max_batch_rows: goal rows per device execution (requests are split to fit).
       max_delay_s: how long a batch that is not full waits, after its oldest request arrived,
         for more rows of the same key before it is dispatched; 0 (the default) dispatches as
-        soon as the device is free. Rows still share executions under load, as
-        they queue while the device works; a delay only holds a lone request back (in process
+        soon as the device is free. Rows still share executions under load, as they queue
+        while the device works; a delay only holds a lone request back (in process
         on docs/benchmarks.md's machine, 1 ms took one caller's 1-goal requests from 0.45 ms to
         1.5 ms at the median and cut 16 callers' throughput by a third, without gaining at 64).
       max_queue_rows: bound of the queue in goal rows (not requests); beyond it, Overloaded.
@@ -185,7 +185,7 @@ class _Outcome(enum.Enum):
 
 @dataclasses.dataclass(eq=False, slots=True)
 class _Request:
-    """One submit. Fields after `future` change under the batcher's lock only.
+    """One submit. Fields after `future` change on the event loop, as the batcher serves it.
 
     `submit` passes the fields up to `future` by position: a call with nine keywords costs the
     event loop 0.3 us more per request.
@@ -407,7 +407,7 @@ class Batcher:
         self._key_rows: dict[Hashable, int] = {}
         self._key_width: dict[Hashable, int] = {}  # columns of the queued rows of each key
         # To the device thread: batches, then None to make it exit.
-        self._inbox: queue.SimpleQueue[_Batch | None] = queue.SimpleQueue()
+        self._inbox: SimpleQueue[_Batch | None] = SimpleQueue()
         self._in_flight: collections.deque[_Batch] = collections.deque()  # handed over, unsettled
         self._in_flight_rows = 0
         self._running_since = 0.0  # when the device started on the oldest batch in flight (about)
@@ -607,10 +607,10 @@ class Batcher:
     def _enqueue(self, request: _Request) -> None:
         """Append to its queue and count its rows."""
         by_key = self._queues[request.priority]
-        queue_ = by_key.get(request.key)
-        if queue_ is None:
-            queue_ = by_key[request.key] = collections.deque()
-        queue_.append(request)
+        queue = by_key.get(request.key)
+        if queue is None:
+            queue = by_key[request.key] = collections.deque()
+        queue.append(request)
         self._count_queued(request.priority, request.key, request.rows)
         self._queued_requests += 1
 
@@ -708,13 +708,13 @@ class Batcher:
             by_key = self._queues[level]
             best: _Request | None = None
             for key in list(by_key):
-                queue_ = by_key[key]
-                while queue_ and queue_[0].outcome is not None:
-                    queue_.popleft()
-                if not queue_:
+                queue = by_key[key]
+                while queue and queue[0].outcome is not None:
+                    queue.popleft()
+                if not queue:
                     del by_key[key]
-                elif best is None or queue_[0].seq < best.seq:
-                    best = queue_[0]
+                elif best is None or queue[0].seq < best.seq:
+                    best = queue[0]
             if best is not None:
                 return best
         return None
@@ -730,12 +730,12 @@ class Batcher:
         expired: list[_Settlement] = []
         offset = 0
         for level in Priority:
-            queue_ = self._queues[level].get(key)
+            queue = self._queues[level].get(key)
             taken = 0  # rows of this level, counted out of the queue once
-            while queue_ and budget:
-                request = queue_[0]
+            while queue and budget:
+                request = queue[0]
                 if request.outcome is not None:
-                    queue_.popleft()
+                    queue.popleft()
                     continue
                 if now >= request.deadline:
                     self._retire(request, _Outcome.EXPIRED)
@@ -745,7 +745,7 @@ class Batcher:
                         "was queued"
                     )
                     expired.append((request.future, None, error))
-                    queue_.popleft()
+                    queue.popleft()
                     continue
                 take = min(budget, request.rows - request.next_row)
                 start = request.next_row
@@ -756,10 +756,10 @@ class Batcher:
                 budget -= take
                 if request.next_row == request.rows:
                     self._queued_requests -= 1
-                    queue_.popleft()
+                    queue.popleft()
             if taken:
                 self._count_queued(level, key, -taken)
-            if queue_ is not None and not queue_:
+            if queue is not None and not queue:
                 del self._queues[level][key]
         return segments, expired
 
@@ -813,7 +813,8 @@ class Batcher:
             self._delay_timer.cancel()
         assert self._loop is not None
         self._delay_until = due
-        self._delay_timer = self._loop.call_at(due, self._on_delay)
+        self._delay_timer = self._loop.call_later(max(0.0, due - time.monotonic()),
+                                                  self._on_delay)
 
     def _on_delay(self) -> None:
         self._delay_timer, self._delay_until = None, math.inf

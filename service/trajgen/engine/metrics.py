@@ -74,11 +74,8 @@ class RequestTally(Collector):
         """Count one request answered with `goals` goal rows, and where its time went."""
         self.ok += 1
         self.goals += goals
-        queue, compute = self.queue, self.compute  # LoopHistogram.observe, without two calls
-        queue.counts[bisect_left(queue.bounds, queue_s)] += 1
-        queue.sum += queue_s
-        compute.counts[bisect_left(compute.bounds, compute_s)] += 1
-        compute.sum += compute_s
+        self.queue.observe(queue_s)
+        self.compute.observe(compute_s)
 
     def count(self, outcome: str) -> None:
         """Count one request that ended with `outcome` (OK, or an error class name)."""

@@ -379,7 +379,9 @@ class Batcher:
     not full waits for company up to that long). While it runs, only a full batch is handed over
     behind it (MAX_IN_FLIGHT), so that the device does not wait for the loop between full
     batches; a partial one waits for the device to finish, gathering the rows that arrive
-    meanwhile.
+    meanwhile. A batch handed over goes before rows that arrive later, REALTIME ones included
+    (one batch at most), and runs whole: a request of it that expires or is cancelled is
+    answered at once, its rows' results discarded.
 
     Args:
       run_batch: the compiled computation; called only on the device thread.

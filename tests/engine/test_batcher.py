@@ -621,6 +621,39 @@ def test_cancelled_requests_leave_the_queue_and_never_run() -> None:
 
 
 @pytest.mark.timeout(30)
+@pytest.mark.parametrize("rows", [2, 6])  # in one piece, and split over two batches
+def test_a_cancel_that_lands_just_before_the_results_spares_the_rest_of_the_batch(
+        rows: int) -> None:
+    # The task is cancelled (its future with it) in the loop iteration that settles the batch,
+    # before the task itself has heard: its result is dropped, its batch-mates get theirs.
+    async def scenario() -> None:
+        loop = asyncio.get_running_loop()
+        victim: list[asyncio.Task] = []
+
+        class CancellingDevice(SpiralDevice):
+            def __call__(self, goals: np.ndarray, key: Hashable) -> BatchOutput:
+                output = super().__call__(goals, key)
+                if victim and len(self.calls) == (1 if rows == 2 else 2):
+                    loop.call_soon_threadsafe(victim[0].cancel)  # queued before the results
+                return output
+
+        device = CancellingDevice()
+        async with running(device, max_batch_rows=4, max_delay_s=0.0) as batcher:
+            first, second = goals_of(rows), goals_of(1)
+            victim.append(asyncio.create_task(batcher.submit(first, "k")))
+            mate = asyncio.create_task(batcher.submit(second, "k"))
+            with pytest.raises(asyncio.CancelledError):
+                await victim[0]
+            assert_result_matches(await mate, second)
+            stats = batcher.stats()
+            assert stats.cancelled == 1 and stats.queued_rows == 0 and stats.alive
+            goals = goals_of(1)
+            assert_result_matches(await batcher.submit(goals, "k"), goals)
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
 def test_survives_a_storm_of_cancellations_and_tiny_deadlines() -> None:
     async def scenario() -> None:
         rng = random.Random(7)

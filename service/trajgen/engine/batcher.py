@@ -412,11 +412,12 @@ class Batcher:
         self._inbox: SimpleQueue[_Batch | None] = SimpleQueue()
         self._in_flight: collections.deque[_Batch] = collections.deque()  # handed over, unsettled
         self._in_flight_rows = 0
-        self._running_since = 0.0  # when the device started on the oldest batch in flight (about)
         self._dispatch_handle: asyncio.Handle | None = None  # _dispatch_soon, scheduled
         self._delay_timer: asyncio.TimerHandle | None = None
         self._delay_until = math.inf
-        self._progress_at = time.monotonic()  # last hand-over to an idle device, or settled batch
+        # The last hand-over to an idle device or settled batch: about when the device started
+        # on the oldest batch in flight (for the wait estimate and the watchdog).
+        self._progress_at = time.monotonic()
         self._timings: collections.deque[tuple[float, int]] = collections.deque()
         self._timed_s = 0.0
         self._timed_rows = 0
@@ -597,7 +598,7 @@ class Batcher:
         in_flight_left = 0.0
         if self._in_flight_rows:
             in_flight_left = max(0.0, self._in_flight_rows * row_time
-                                 - (now - self._running_since))
+                                 - (now - self._progress_at))
         wait_s = (ahead + rows) * row_time + in_flight_left
         if wait_s > timeout_s:
             self._rejected += 1
@@ -802,7 +803,7 @@ class Batcher:
                                         for request, start, stop, _ in segments])
             batch = _Batch(head.key, segments, goals.shape[0], goals)
             if not self._in_flight:
-                self._running_since = self._progress_at = now
+                self._progress_at = now
             self._in_flight.append(batch)
             self._in_flight_rows += batch.rows
             self._inbox.put(batch)
@@ -830,7 +831,7 @@ class Batcher:
         assert in_flight and in_flight[0] is batch, "batches finish in the order handed over"
         in_flight.popleft()
         self._in_flight_rows -= batch.rows
-        self._running_since = self._progress_at = ran.finished
+        self._progress_at = ran.finished
         # The next batch first: the device works while the loop settles this one's requests.
         if self._queued_rows:
             self._dispatch()
@@ -847,8 +848,10 @@ class Batcher:
             self._record_timing(compute_s, batch.rows)
             items = ran.arrays.items()
             for request, start, stop, offset in batch.segments:
-                if request.outcome is not None:
-                    continue  # cancelled, expired or stopped meanwhile: discard
+                if request.outcome is not None or request.future.done():
+                    # cancelled, expired or stopped meanwhile (a done future with no outcome: its
+                    # task was cancelled and will retire it when told): discard
+                    continue
                 rows = stop - start
                 end = offset + rows
                 if rows == request.rows:  # in one piece: views of the batch's copy

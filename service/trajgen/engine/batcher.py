@@ -840,7 +840,7 @@ class Batcher:
         if error is not None:
             self._failed_batches += 1
             _settle_all([(request.future, None, error) for request, *_ in batch.segments
-                         if self._retire(request, _Outcome.FAILED)])
+                         if not request.future.done() and self._retire(request, _Outcome.FAILED)])
         else:
             self._batches += 1
             self._rows += batch.rows

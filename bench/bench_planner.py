@@ -106,7 +106,7 @@ TARGET_BATCHING = 10.0
 # 20 gave ~0.1 s, where one scheduler hiccup moved the ratio by 20 %) and a max_batch_rows=1
 # round of `single_requests` per caller (about as long).
 FULL = {"fast": 200, "solve": 20, "dense": 4, "jac": 40, "burst": 3, "requests": 100,
-        "single_requests": 10, "lone_requests": 200, "engine_rounds": 7, "pool": 200}
+        "single_requests": 10, "lone_requests": 200, "engine_rounds": 15, "pool": 200}
 QUICK = {"fast": 30, "solve": 5, "dense": 2, "jac": 10, "burst": 2, "requests": 5,
          "single_requests": 2, "lone_requests": 20, "engine_rounds": 2, "pool": 30}
 

@@ -263,17 +263,20 @@ def test_results_match_each_request_alone() -> None:
 
 
 @pytest.mark.timeout(30)
-def test_small_requests_share_one_device_call() -> None:
+@pytest.mark.parametrize(("max_delay_s", "count"), [(0.05, 50), (0.0, 10)])
+def test_small_requests_submitted_together_share_one_device_call(max_delay_s: float,
+                                                                 count: int) -> None:
+    # Without a delay too: an idle device gets the rows at the end of the loop iteration in
+    # which they were submitted, so the requests of one iteration share one execution.
     async def scenario() -> None:
         device = SpiralDevice()
-        async with running(device, max_batch_rows=64, max_delay_s=0.05) as batcher:
-            requests = [goals_of(1) for _ in range(50)]
+        async with running(device, max_batch_rows=64, max_delay_s=max_delay_s) as batcher:
+            requests = [goals_of(1) for _ in range(count)]
             results = await asyncio.gather(*(batcher.submit(g, "k") for g in requests))
         for goals, result in zip(requests, results):
             assert_result_matches(result, goals)
-        assert len(device.calls) <= 3, device.batch_sizes()
-        assert sum(device.batch_sizes()) == 50
-        assert max(result.batch_rows for result in results) >= 25
+            assert result.batch_rows == count
+        assert device.batch_sizes() == [count]
 
     asyncio.run(scenario())
 
@@ -363,22 +366,6 @@ def test_zero_delay_dispatches_as_soon_as_the_device_is_free() -> None:
             second = await batcher.submit(goals_of(1), "k")
         assert device.batch_sizes() == [1, 1]
         assert first.queue_s < 0.1 and second.queue_s < 0.1  # nobody waited for company
-
-    asyncio.run(scenario())
-
-
-@pytest.mark.timeout(30)
-def test_rows_submitted_together_share_a_batch_without_a_delay() -> None:
-    # With max_delay_s = 0 an idle device gets the rows at the end of the loop iteration in
-    # which they were submitted, so the requests of one iteration share one execution.
-    async def scenario() -> None:
-        device = SpiralDevice()
-        async with running(device, max_batch_rows=64, max_delay_s=0.0) as batcher:
-            requests = [goals_of(1) for _ in range(10)]
-            results = await asyncio.gather(*(batcher.submit(g, "k") for g in requests))
-        for goals, result in zip(requests, results):
-            assert_result_matches(result, goals)
-        assert device.batch_sizes() == [10]
 
     asyncio.run(scenario())
 

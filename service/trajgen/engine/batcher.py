@@ -795,12 +795,9 @@ class Batcher:
                 _settle_all(expired)
             if not segments:
                 continue
-            if len(segments) == 1 and segments[0][2] - segments[0][1] == segments[0][0].rows:
-                goals = segments[0][0].goals  # one request, whole: its own array
-            else:
-                goals = np.concatenate([request.goals if stop - start == request.rows
-                                        else request.goals[start:stop]
-                                        for request, start, stop, _ in segments])
+            goals = np.concatenate([request.goals if stop - start == request.rows
+                                    else request.goals[start:stop]
+                                    for request, start, stop, _ in segments])
             batch = _Batch(head.key, segments, goals.shape[0], goals)
             if not self._in_flight:
                 self._progress_at = now
@@ -853,12 +850,11 @@ class Batcher:
                     # task was cancelled and will retire it when told): discard
                     continue
                 rows = stop - start
-                end = offset + rows
-                if rows == request.rows:  # in one piece: views of the batch's copy
+                piece = {name: a[offset:offset + rows] for name, a in items}  # views of the copy
+                if rows == request.rows:  # in one piece
                     request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
-                    request.future.set_result(Result(
-                        {name: a[offset:end] for name, a in items},
-                        ran.started - request.submitted_at, compute_s, batch.rows))
+                    request.future.set_result(Result(piece, ran.started - request.submitted_at,
+                                                     compute_s, batch.rows))
                     continue
                 if request.queue_s is None:
                     request.queue_s = ran.started - request.submitted_at
@@ -866,7 +862,7 @@ class Batcher:
                 request.batch_rows = max(request.batch_rows, batch.rows)
                 if request.pieces is None:
                     request.pieces = []
-                request.pieces.append({name: a[offset:end] for name, a in items})
+                request.pieces.append(piece)
                 request.rows_done += rows
                 if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
                     self._settle_split(request)

@@ -18,7 +18,8 @@ ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1
 
-# g++ builds the native CPU kernels (setup.py, trajgen/native/kernels.cc); only this stage has it.
+# g++ builds the native CPU kernels (setup.py, trajgen/native/kernels.cc) and, with the gcc it
+# brings, the batcher that mypyc compiles (trajgen/engine/batcher.py); only this stage has them.
 RUN apt-get update \
  && apt-get install -y --no-install-recommends g++=4:12.2.0-3 \
  && rm -rf /var/lib/apt/lists/*
@@ -41,6 +42,7 @@ RUN if [ -n "${JAX_EXTRA}" ]; then \
     fi \
  && python -c "import importlib.resources as r; m = r.files('trajgen') / 'models' / 'default'; assert (m / 'model.json').is_file() and (m / 'weights.safetensors').is_file(), m" \
  && python -c "import trajgen.native as n; assert n.available(), n.unavailable_reason()" \
+ && python -c "import trajgen.engine as e; assert e.COMPILED['batcher'], e.COMPILED" \
  && trajgen --version
 
 # ---- runtime: the venv only, as a non-root user ------------------------------------------------

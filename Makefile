@@ -14,7 +14,8 @@ STAMP  := $(VENV)/.installed
 SYSTEM_PACKAGES := chromium cmake g++ libgrpc++-dev libprotobuf-dev protobuf-compiler \
                    protobuf-compiler-grpc
 
-$(STAMP): pyproject.toml setup.py service/trajgen/native/kernels.cc clients/python/pyproject.toml
+$(STAMP): pyproject.toml setup.py service/trajgen/native/kernels.cc service/trajgen/engine/batcher.py \
+          clients/python/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
@@ -51,6 +52,7 @@ test-clients: system-deps $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/bench_solver.py
 	$(PY) bench/bench_planner.py
+	$(PY) bench/bench_compiled.py
 	$(PY) bench/bench_service.py
 	$(PY) bench/bench_optimize.py
 

@@ -329,10 +329,10 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
     return r
 
 
-def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
+def measure_engine(planner, pool: list[np.ndarray], reps: dict, setups: dict = SETUPS) -> dict:
     """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1, and one caller
-    alone, in three setups (SETUPS): as `trajgen serve` runs by default, with the engine's threads
-    colocated on one CPU (`colocate_threads`), and on asyncio's own event loop.
+    alone, in three setups (`setups`, default SETUPS): as `trajgen serve` runs by default, with
+    the engine's threads colocated on one CPU (`colocate_threads`), and on asyncio's own event loop.
 
     The nine engines (three loads, three setups) take turns: `engine_rounds` rounds, each
     running, for each setup, a batched round (`requests` per caller), a max_batch_rows=1 round
@@ -356,8 +356,8 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
              "single": (single, CALLERS, reps["single_requests"]),
              "lone": (batched, 1, reps["lone_requests"])}
     figures = {name + suffix: {"rates": [], "latencies": [], "errors": 0, "batch_rows": [],
-                               "compute_ms": [], "batches": 0, "wall_s": 0.0}
-               for suffix in SETUPS for name in loads}
+                               "compute_ms": [], "batches": 0, "wall_s": 0.0, "loop_cpu_s": 0.0}
+               for suffix in setups for name in loads}
 
     async def caller(engine: Engine, c: int, count: int, into: dict | None) -> None:
         for i in range(count):
@@ -387,9 +387,10 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
                 await asyncio.gather(*(caller(engine, c, 2, None) for c in range(callers)))
                 batches_before = engine.batcher.stats().batches
                 done_before = len(f["latencies"])
-                t0 = time.perf_counter()
+                t0, cpu0 = time.perf_counter(), time.thread_time()
                 await asyncio.gather(*(caller(engine, c, count, f) for c in range(callers)))
                 wall = time.perf_counter() - t0
+                f["loop_cpu_s"] += time.thread_time() - cpu0  # the event loop's thread only
                 f["rates"].append((len(f["latencies"]) - done_before) / wall)
                 f["batches"] += engine.batcher.stats().batches - batches_before
                 f["wall_s"] += wall
@@ -398,7 +399,7 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
                 await engine.stop()
 
     for _ in range(reps["engine_rounds"]):
-        for suffix, (event_loop, colocate) in SETUPS.items():
+        for suffix, (event_loop, colocate) in setups.items():
             loops.run(turn(suffix, colocate), event_loop)
 
     out = {}
@@ -414,9 +415,10 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict) -> dict:
             # requests it is the row-weighted mean batch time, close to the plain mean here
             # (batches are all about the same size).
             "batch_ms": float(np.mean(f["compute_ms"])),
-            "device_busy": f["batches"] * float(np.mean(f["compute_ms"])) / 1e3 / f["wall_s"]}
+            "device_busy": f["batches"] * float(np.mean(f["compute_ms"])) / 1e3 / f["wall_s"],
+            "loop_us_per_request": f["loop_cpu_s"] / len(lat) * 1e6}
     out["event_loop"] = loops.resolve(DEFAULT_EVENT_LOOP)
-    for suffix in SETUPS:
+    for suffix in setups:
         out["round_ratios" + suffix] = [b / s for b, s in zip(out["batched" + suffix]["rates"],
                                                                out["single" + suffix]["rates"])]
     return out

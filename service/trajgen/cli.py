@@ -174,7 +174,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from trajgen.config import Settings
-    from trajgen.engine import loops
+    from trajgen.engine import COMPILED, loops
     from trajgen.engine.planner import Planner, set_cpu_async_dispatch
     from trajgen.transports.service import Ports, run_service
 
@@ -194,7 +194,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     def on_ports(ports: Ports, engine: object) -> None:
         engines.append(engine)
         print(f"trajgen serve: REST on http://{settings.host}:{ports.http}, gRPC on "
-              f"{settings.host}:{ports.grpc} ({event_loop} event loop); warming up",
+              f"{settings.host}:{ports.grpc} ({event_loop} event loop, batcher "
+              f"{'compiled' if COMPILED['batcher'] else 'from its Python source'}); warming up",
               file=sys.stderr, flush=True)
 
     def on_ready() -> None:

@@ -156,7 +156,7 @@ def test_colocated_threads_share_one_cpu_and_answer_the_same(planner):
         await engine.start()
         try:
             loop_cpus = frozenset(os.sched_getaffinity(0))
-            device_cpus = frozenset(os.sched_getaffinity(engine.batcher._thread.native_id))
+            device_cpus = frozenset(os.sched_getaffinity(engine.batcher._device_thread.native_id))
             # a worker thread (VJP, optimisation) made by the pinned loop thread runs anywhere
             worker_cpus = await engine._on_worker("probe", 10.0,
                                                   lambda: frozenset(os.sched_getaffinity(0)))

@@ -3,6 +3,12 @@
 Batches are formed and settled on the event loop; the device thread only runs them. It never
 touches a request: each object a request is made of stays on the event loop's thread (and CPU),
 which under many small requests saves more than the queue bookkeeping costs there.
+
+Where a C compiler is found, setup.py compiles this module with mypyc: the event loop's share of
+a small request costs about a sixth less (docs/architecture.md, "Compiled modules"). Its classes
+are then native: their declared attribute types are enforced at run time and their methods cannot
+be replaced on an instance or the class. `trajgen.engine` runs this source instead where the
+compiled module was built from another version of it, or TRAJGEN_PURE_PYTHON=1 asks for it.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from queue import SimpleQueue
 from typing import Any, NamedTuple
 
 import numpy as np
+from mypy_extensions import mypyc_attr
 
 from trajgen.errors import DeadlineExceeded, InvalidRequest, NotReady, Overloaded, TrajgenError
 from trajgen.limits import GOAL_COLUMNS
@@ -67,6 +74,7 @@ def _is_real(value: object) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
+@mypyc_attr(native_class=False)  # a plain class: __post_init__ checks the values' types itself
 @dataclasses.dataclass(frozen=True)
 class BatcherConfig:
     """Limits of one batcher.
@@ -92,16 +100,17 @@ class BatcherConfig:
     stall_after_s: float = 10.0
 
     def __post_init__(self) -> None:
-        if not _is_int(self.max_batch_rows) or self.max_batch_rows < 1:
-            raise ValueError("max_batch_rows must be an integer >= 1")
-        if not _is_real(self.max_delay_s) or self.max_delay_s < 0:
+        # The values as given: compiled, an attribute read as its declared type is converted
+        # first (2.5 raises TypeError, True becomes 1) rather than checked here.
+        values: dict[str, Any] = vars(self)
+        for name in ("max_batch_rows", "max_queue_rows"):
+            if not _is_int(values[name]) or values[name] < 1:
+                raise ValueError(f"{name} must be an integer >= 1")
+        if not _is_real(values["max_delay_s"]) or values["max_delay_s"] < 0:
             raise ValueError("max_delay_s must be a finite number >= 0")
-        if not _is_int(self.max_queue_rows) or self.max_queue_rows < 1:
-            raise ValueError("max_queue_rows must be an integer >= 1")
-        if not _is_real(self.default_timeout_s) or self.default_timeout_s <= 0:
-            raise ValueError("default_timeout_s must be a finite number > 0")
-        if not _is_real(self.stall_after_s) or self.stall_after_s <= 0:
-            raise ValueError("stall_after_s must be a finite number > 0")
+        for name in ("default_timeout_s", "stall_after_s"):
+            if not _is_real(values[name]) or values[name] <= 0:
+                raise ValueError(f"{name} must be a finite number > 0")
 
 
 class BatchOutput(NamedTuple):
@@ -253,6 +262,7 @@ def _settle_all(settlements: list[_Settlement]) -> None:
         if error is not None:
             future.set_exception(error)
         else:
+            assert result is not None, "a settlement has a result or an error"
             future.set_result(result)
 
 
@@ -395,7 +405,8 @@ class Batcher:
         self._config = config
         self._state = _State.NEW
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread: threading.Thread | None = None
+        # (Not `_thread`: mypyc's C name for that attribute, `__thread`, is a C keyword.)
+        self._device_thread: threading.Thread | None = None
         self._exited: asyncio.Event | None = None
         self._drained: asyncio.Event | None = None  # set, while draining, once nothing is left
         # priority -> key -> requests in submit order; entries retired meanwhile are skipped lazily.
@@ -448,11 +459,11 @@ class Batcher:
         self._loop = loop
         self._exited = asyncio.Event()
         self._drained = asyncio.Event()
-        self._thread = threading.Thread(target=self._device_loop, name="trajgen-device",
-                                        daemon=True)
+        self._device_thread = threading.Thread(target=self._device_loop, name="trajgen-device",
+                                               daemon=True)
         self._state = _State.RUNNING
         self._progress_at = time.monotonic()
-        self._thread.start()
+        self._device_thread.start()
 
     async def stop(self, *, grace_s: float = 5.0) -> None:
         """Stop accepting, finish queued work within grace_s, then fail what is left with NotReady.
@@ -467,7 +478,8 @@ class Batcher:
             return
         if self._state is not _State.RUNNING:
             return
-        assert self._exited is not None and self._drained is not None and self._thread is not None
+        assert self._exited is not None and self._drained is not None
+        assert self._device_thread is not None
         self._state = _State.DRAINING
         self._dispatch()  # the batching delay no longer applies
         if self._queued_rows or self._in_flight:
@@ -496,7 +508,7 @@ class Batcher:
                 await asyncio.wait_for(self._exited.wait(), timeout=JOIN_TIMEOUT_S)
             except TimeoutError:
                 return
-            self._thread.join(timeout=JOIN_TIMEOUT_S)
+            self._device_thread.join(timeout=JOIN_TIMEOUT_S)
 
     # ---------------------------------------------------------------- submit
 
@@ -505,8 +517,8 @@ class Batcher:
         goals: np.ndarray,
         key: Hashable,
         *,
-        timeout_s: float | None = None,
-        priority: Priority = Priority.REALTIME,
+        timeout_s: object = None,
+        priority: object = Priority.REALTIME,
         owned: bool = False,
     ) -> Result:
         """Queue goal rows and wait for their results.
@@ -514,8 +526,10 @@ class Batcher:
         Args:
           goals: `(n, 5)` float rows (x, y, theta, kappa0, kappa_f), n >= 1.
           key: the compiled variant; rows of different keys never share a batch.
-          timeout_s: deadline from now, seconds; default config.default_timeout_s.
-          priority: REALTIME rows are dispatched before BULK rows.
+          timeout_s: deadline from now, seconds (a finite number > 0); default
+            config.default_timeout_s.
+          priority: a Priority or its value; REALTIME rows are dispatched before BULK rows.
+          (Both typed object: they are checked here, in the same way where mypyc compiled this.)
           owned: the caller gives `goals` up (it will not touch the array again), so a float32
             C-contiguous array is queued without a copy; by default the batcher copies.
         Returns:
@@ -926,7 +940,7 @@ class Batcher:
     def stats(self) -> BatcherStats:
         """A snapshot of queue depth, counters and health (call it on the event loop)."""
         now = time.monotonic()
-        thread_ok = self._thread is not None and self._thread.is_alive()
+        thread_ok = self._device_thread is not None and self._device_thread.is_alive()
         progressing = not self._in_flight or now - self._progress_at <= self._config.stall_after_s
         return BatcherStats(
             queued_rows=self._queued_rows,

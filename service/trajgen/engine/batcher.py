@@ -5,7 +5,7 @@ touches a request: each object a request is made of stays on the event loop's th
 which under many small requests saves more than the queue bookkeeping costs there.
 
 Where a C compiler is found, setup.py compiles this module with mypyc: the event loop's share of
-a small request costs about a sixth less (docs/architecture.md, "Compiled modules"). Its classes
+a small request costs 15-20 % less (docs/architecture.md, "Compiled modules"). Its classes
 are then native: their declared attribute types are enforced at run time and their methods cannot
 be replaced on an instance or the class. `trajgen.engine` runs this source instead where the
 compiled module was built from another version of it, or TRAJGEN_PURE_PYTHON=1 asks for it.

@@ -79,6 +79,18 @@ def test_an_edited_source_runs_in_place_of_the_stale_compiled_batcher(tmp_path: 
     assert "was not compiled from this batcher.py" in run.stderr
 
 
+def test_a_compiled_batcher_that_does_not_import_leaves_the_source_to_run(tmp_path: Path) -> None:
+    shutil.copytree(PACKAGE, tmp_path / "trajgen", ignore=shutil.ignore_patterns("__pycache__"))
+    source = tmp_path / "trajgen" / "engine" / "batcher.py"
+    compiled = trajgen.engine.compiled_file(source)
+    assert compiled is not None
+    compiled.write_bytes(b"not an extension module")  # e.g. a build for another interpreter
+    run = _python(WHICH, path=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["False", str(source)]
+    assert f"{compiled.name} does not import" in run.stderr
+
+
 def test_trajgen_pure_python_runs_the_source(package_copy: Path) -> None:
     run = _python(WHICH, path=package_copy, pure=True)
     assert run.returncode == 0, run.stderr

@@ -42,8 +42,9 @@ def test_sigterm_drains_accepted_requests_and_exits_0():
         stderr=subprocess.PIPE, text=True)
     try:
         ports = _read_line(process, r"http://127\.0\.0\.1:(\d+), gRPC on 127\.0\.0\.1:(\d+) "
-                                    r"\((\w+) event loop\)", 60)
+                                    r"\((\w+) event loop, batcher ([\w ]+)\)", 60)
         assert ports.group(3) == loops.resolve()  # uvloop where installed
+        assert ports.group(4) == "compiled"  # by mypyc, as built here (tests/engine/test_compiled.py)
         url = f"http://127.0.0.1:{ports.group(1)}"
         _read_line(process, r"ready", 150)
         assert httpx.get(url + "/readyz").status_code == 200

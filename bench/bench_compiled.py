@@ -28,7 +28,9 @@ import bench_solver  # noqa: E402
 from bench_solver import DOC, ROOT, command_line, machine, source_revision  # noqa: E402
 
 SECTION = "## Batcher: compiled by mypyc vs its Python source"
-PURE_PYTHON_ENV = "TRAJGEN_PURE_PYTHON"  # trajgen.engine.PURE_PYTHON_ENV (not imported: no JAX here)
+# trajgen.engine.PURE_PYTHON_ENV, not imported: importing trajgen starts JAX, which this parent
+# process does not need (each child checks which batcher it ran, `run_child`).
+PURE_PYTHON_ENV = "TRAJGEN_PURE_PYTHON"
 FULL = {"pairs": 4, "engine_rounds": 15}
 QUICK = {"pairs": 1, "engine_rounds": 2}
 

@@ -183,7 +183,7 @@ class _State(enum.Enum):
 
 
 class _Outcome(enum.Enum):
-    """How a request left the batcher; set exactly once, under the lock."""
+    """How a request left the batcher; set exactly once, on the event loop."""
 
     DONE = "done"
     FAILED = "failed"

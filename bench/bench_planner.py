@@ -25,7 +25,8 @@ per round, and the first of those, "cold" after other work, is reported beside t
   4. jacobians=True (100 states) against the plain call.
   5. The Engine: 64 concurrent asyncio callers sending 1-goal requests, batched vs
      max_batch_rows=1, and one caller alone: as `trajgen serve` runs it by default (uvloop where
-     installed, threads placed by the OS), with colocate_threads=True, and on asyncio's own loop.
+     installed, threads placed by the OS), with colocate_threads=True, with inline_max_rows=64,
+     and on asyncio's own loop.
   6. Peak RSS and cold start-up time (load + warm-up of every bucket) in a fresh subprocess.
 
 Per-call figures are the median of the warm calls ("Hz" = 1 / median); the best call and the
@@ -38,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -80,11 +82,13 @@ CALLERS = 64
 ENGINE_TIMEOUT_S = 30.0  # generous: the comparison is throughput, not admission control
 ENGINE_MAX_DELAY_S = BatcherConfig.max_delay_s  # the default
 ENGINE_MAX_BATCH_ROWS = 512
-# Engine setups, name suffix -> (event loop, colocate_threads): as `trajgen serve` runs by default,
-# then with each of those two settings changed.
-SETUPS = {"": (DEFAULT_EVENT_LOOP, DEFAULT_COLOCATE_THREADS),
-          " colocated": (DEFAULT_EVENT_LOOP, True),
-          " asyncio": ("asyncio", DEFAULT_COLOCATE_THREADS)}
+# Engine setups, name suffix -> (event loop, colocate_threads, inline_max_rows): as `trajgen serve`
+# runs by default, then with each of those settings changed.
+INLINE_MAX_ROWS = 64  # the inline setup: batches up to the benchmark's 64 callers run on the loop
+SETUPS = {"": (DEFAULT_EVENT_LOOP, DEFAULT_COLOCATE_THREADS, BatcherConfig.inline_max_rows),
+          " colocated": (DEFAULT_EVENT_LOOP, True, BatcherConfig.inline_max_rows),
+          " inline": (DEFAULT_EVENT_LOOP, DEFAULT_COLOCATE_THREADS, INLINE_MAX_ROWS),
+          " asyncio": ("asyncio", DEFAULT_COLOCATE_THREADS, BatcherConfig.inline_max_rows)}
 
 KERNELS_NATIVE = ("the native CPU kernels (`trajgen.native`: the sparse network and the sampled "
                   "states as XLA custom calls)")
@@ -331,10 +335,11 @@ def measure_in_process(planner, pool: list[np.ndarray], reps: dict) -> dict:
 
 def measure_engine(planner, pool: list[np.ndarray], reps: dict, setups: dict = SETUPS) -> dict:
     """Section 5: CALLERS concurrent 1-goal callers, batched vs max_batch_rows=1, and one caller
-    alone, in three setups (`setups`, default SETUPS): as `trajgen serve` runs by default, with
-    the engine's threads colocated on one CPU (`colocate_threads`), and on asyncio's own event loop.
+    alone, in four setups (`setups`, default SETUPS): as `trajgen serve` runs by default, with
+    the engine's threads colocated on one CPU (`colocate_threads`), with batches of up to
+    INLINE_MAX_ROWS rows run on the event loop (`inline_max_rows`), and on asyncio's own loop.
 
-    The nine engines (three loads, three setups) take turns: `engine_rounds` rounds, each
+    The twelve engines (three loads, four setups) take turns: `engine_rounds` rounds, each
     running, for each setup, a batched round (`requests` per caller), a max_batch_rows=1 round
     (`single_requests` per caller, sized to last about as long) and one caller's
     `lone_requests`, so all see the same machine. A setup's engines run on a new event loop of
@@ -374,9 +379,9 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict, setups: dict = S
                 into["batch_rows"].append(timing.batch_rows)
                 into["compute_ms"].append(timing.compute_ms)
 
-    async def turn(suffix: str, colocate: bool) -> None:
-        engines = {name: Engine(planner, config, warmup_variants=(variant,),
-                                colocate_threads=colocate)
+    async def turn(suffix: str, colocate: bool, inline_max_rows: int) -> None:
+        engines = {name: Engine(planner, dataclasses.replace(config, inline_max_rows=inline_max_rows),
+                                warmup_variants=(variant,), colocate_threads=colocate)
                    for name, (config, _, _) in loads.items()}
         for engine in engines.values():
             await engine.start()
@@ -399,8 +404,8 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict, setups: dict = S
                 await engine.stop()
 
     for _ in range(reps["engine_rounds"]):
-        for suffix, (event_loop, colocate) in setups.items():
-            loops.run(turn(suffix, colocate), event_loop)
+        for suffix, (event_loop, colocate, inline_max_rows) in setups.items():
+            loops.run(turn(suffix, colocate, inline_max_rows), event_loop)
 
     out = {}
     for name, f in figures.items():
@@ -548,6 +553,9 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
                        ("batched colocated", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}, "
                                             "colocate_threads=True"),
                        ("single colocated", "max_batch_rows=1, colocate_threads=True"),
+                       ("batched inline", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}, "
+                                         f"inline_max_rows={INLINE_MAX_ROWS}"),
+                       ("single inline", f"max_batch_rows=1, inline_max_rows={INLINE_MAX_ROWS}"),
                        ("batched asyncio", f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}, asyncio's "
                                            "own event loop"),
                        ("single asyncio", "max_batch_rows=1, asyncio's own event loop")):
@@ -560,10 +568,13 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
                      f"{x['batch_ms']:.2f} ms device time each; device busy "
                      f"{100 * x['device_busy']:.0f} % of the wall time", "", ""))
     lone, lone_c, lone_a = e["lone"], e["lone colocated"], e["lone asyncio"]
+    lone_i = e["lone inline"]
     rows.append(("   Engine, one caller x 1-goal requests (latency at light load), "
                  f"max_batch_rows={ENGINE_MAX_BATCH_ROWS}",
                  f"p50 {lone['p50_ms']:.3f} ms, p99 {lone['p99_ms']:.3f} ms; colocate_threads=True: "
-                 f"p50 {lone_c['p50_ms']:.3f} ms, p99 {lone_c['p99_ms']:.3f} ms; asyncio's loop: "
+                 f"p50 {lone_c['p50_ms']:.3f} ms, p99 {lone_c['p99_ms']:.3f} ms; "
+                 f"inline_max_rows={INLINE_MAX_ROWS}: p50 {lone_i['p50_ms']:.3f} ms, p99 "
+                 f"{lone_i['p99_ms']:.3f} ms; asyncio's loop: "
                  f"p50 {lone_a['p50_ms']:.3f} ms, p99 {lone_a['p99_ms']:.3f} ms; "
                  f"{lone['requests']:,} requests each", "", ""))
     rows.append(("   one 1-goal call alone (`run_bucket`, 1-row bucket, outside the engine)",
@@ -580,6 +591,13 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
     rows.append(("   colocated / default placement",
                  f"batched {bc['goals_per_s'] / b['goals_per_s']:.2f}x, max_batch_rows=1 "
                  f"{sc['goals_per_s'] / s['goals_per_s']:.2f}x", "", ""))
+    bi, si, ratios = e["batched inline"], e["single inline"], e["round_ratios inline"]
+    rows.append(("   the same ratio, inline",
+                 f"{bi['goals_per_s'] / si['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
+                 f"{max(ratios):.1f}x)", "", ""))
+    rows.append(("   inline / default",
+                 f"batched {bi['goals_per_s'] / b['goals_per_s']:.2f}x, max_batch_rows=1 "
+                 f"{si['goals_per_s'] / s['goals_per_s']:.2f}x", "", ""))
     ba, sa, ratios = e["batched asyncio"], e["single asyncio"], e["round_ratios asyncio"]
     rows.append(("   the same ratio, asyncio's own event loop",
                  f"{ba['goals_per_s'] / sa['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
@@ -744,10 +762,11 @@ docstring gives the method).
       f"{kk}: max {v['error_max']:.1e}" for kk, v in r['refine'].items())}).
 - Engine: {CALLERS} asyncio tasks, each sending sequential 1-goal requests
   (Variant(num_samples={NUM_SAMPLES})), all at once, after an untimed round of 2 each. The
-  engines take turns: {reps['engine_rounds']} rounds, each with three setups in turn: as
+  engines take turns: {reps['engine_rounds']} rounds, each with four setups in turn: as
   `trajgen serve` runs by default ({e['event_loop']} event loop, threads placed by the OS), with
-  colocate_threads=True (the loop and device threads pinned to one CPU), and on asyncio's own
-  event loop; each setup's engines are started on a new loop of its kind for its turn;
+  colocate_threads=True (the loop and device threads pinned to one CPU), with
+  inline_max_rows={INLINE_MAX_ROWS} (batches of up to that many rows run on the event loop when
+  the device is idle), and on asyncio's own event loop; each setup's engines are started on a new loop of its kind for its turn;
   {reps['requests']} requests per caller batched, then {reps['single_requests']} per caller with
   max_batch_rows=1, then one caller alone sending {reps['lone_requests']} (the latency of a
   lightly loaded engine); goals/s is the median round's (over the round's wall time); latency

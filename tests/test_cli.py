@@ -95,6 +95,23 @@ def test_serve_takes_its_event_loop_from_flag_or_environment(monkeypatch):
         build_parser().parse_args(["serve", "--event-loop", "trio"])
 
 
+def test_serve_takes_inline_batches_from_flag_or_environment(monkeypatch):
+    from trajgen.cli import _serve_overrides, build_parser
+    from trajgen.config import Settings
+
+    def inline_max_rows(*argv: str) -> int:
+        settings = Settings(**_serve_overrides(build_parser().parse_args(["serve", *argv])))
+        return settings.batcher.to_config().inline_max_rows
+
+    assert inline_max_rows() == 0  # off
+    assert inline_max_rows("--inline-max-rows", "64") == 64
+    monkeypatch.setenv("TRAJGEN_BATCHER__INLINE_MAX_ROWS", "8")
+    assert inline_max_rows() == 8
+    assert inline_max_rows("--inline-max-rows", "0") == 0  # the flag over the environment
+    with pytest.raises(ValueError, match="inline_max_rows must be an integer >= 0"):
+        inline_max_rows("--inline-max-rows", "-1")
+
+
 def test_the_cpu_dispatch_mode_takes_effect_only_before_jax_starts():
     # In a fresh process: set before the backend starts, it holds; once the backend runs, a
     # request for the other mode changes nothing and says so.

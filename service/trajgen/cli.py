@@ -159,7 +159,8 @@ def _serve_overrides(args: argparse.Namespace) -> dict:
               "grpc": {"port": args.grpc_port},
               "batcher": {"max_batch_rows": args.max_batch_rows, "max_delay_s": args.max_delay_s,
                           "max_queue_rows": args.max_queue_rows,
-                          "default_timeout_s": args.default_timeout_s}}
+                          "default_timeout_s": args.default_timeout_s,
+                          "inline_max_rows": args.inline_max_rows}}
     for group, values in groups.items():
         given = {k: v for k, v in values.items() if v is not None}
         if given:
@@ -290,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "free; rows queued meanwhile share the next execution)")
     p.add_argument("--max-queue-rows", type=int, help="queue bound in goal rows (then 429)")
     p.add_argument("--default-timeout-s", type=float, help="deadline of requests without one")
+    p.add_argument("--inline-max-rows", type=int,
+                   help="batches of at most this many rows run on the event loop when the device "
+                        "is idle (default 0: never; see docs/service.md)")
     p.add_argument("--drain-grace-s", type=float, help="SIGTERM: time to finish queued work")
     p.add_argument("--compile-cache-dir", type=Path,
                    help="persistent JAX compilation cache: restarts skip compiling (created if "

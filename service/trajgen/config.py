@@ -40,12 +40,14 @@ class BatcherSettings(BaseModel):
     max_delay_s: float = BatcherConfig.max_delay_s
     max_queue_rows: int = BatcherConfig.max_queue_rows
     default_timeout_s: float = BatcherConfig.default_timeout_s
+    inline_max_rows: int = BatcherConfig.inline_max_rows
 
     def to_config(self) -> BatcherConfig:
         """The engine's BatcherConfig (which checks the values)."""
         return BatcherConfig(max_batch_rows=self.max_batch_rows, max_delay_s=self.max_delay_s,
                              max_queue_rows=self.max_queue_rows,
-                             default_timeout_s=self.default_timeout_s)
+                             default_timeout_s=self.default_timeout_s,
+                             inline_max_rows=self.inline_max_rows)
 
 
 class Settings(BaseSettings):

@@ -175,6 +175,8 @@ def _compiled() -> None:
         ("default_timeout_s", 0.0, "default_timeout_s must be a finite number > 0"),
         ("default_timeout_s", float("inf"), "default_timeout_s must be a finite number > 0"),
         ("stall_after_s", -1.0, "stall_after_s must be a finite number > 0"),
+        ("inline_max_rows", -1, "inline_max_rows must be an integer >= 0"),
+        ("inline_max_rows", 1.5, "inline_max_rows must be an integer >= 0"),
     ],
 )
 def test_config_rejects_bad_values(field: str, value: object, message: str) -> None:
@@ -795,5 +797,151 @@ def test_alive_turns_false_while_the_device_is_stuck() -> None:
             assert batcher.stats().alive
             await asyncio.sleep(0.3)
             assert batcher.stats().alive  # idle is not stuck
+
+    asyncio.run(scenario())
+
+
+# ---------------------------------------------------------------- inline batches
+
+
+class ThreadLog:
+    """A RunBatch around a SpiralDevice that records (rows, key, ran on the loop's thread)."""
+
+    def __init__(self, device: SpiralDevice) -> None:
+        self.device = device
+        self.loop_thread: int | None = None  # set by the scenario, on the loop
+        self.runs: list[tuple[int, Hashable, bool]] = []
+
+    def __call__(self, goals: np.ndarray, key: Hashable) -> BatchOutput:
+        self.runs.append((goals.shape[0], key, threading.get_ident() == self.loop_thread))
+        return self.device(goals, key)
+
+
+@contextlib.asynccontextmanager
+async def running_logged(device: SpiralDevice, can_inline: Any = None,
+                         **config: float) -> AsyncIterator[tuple[Batcher, ThreadLog]]:
+    log = ThreadLog(device)
+    log.loop_thread = threading.get_ident()
+    batcher = Batcher(log, BatcherConfig(**config), can_inline=can_inline)  # type: ignore[arg-type]
+    await batcher.start()
+    try:
+        yield batcher, log
+    finally:
+        await batcher.stop(grace_s=2.0)
+
+
+@pytest.mark.timeout(30)
+def test_small_batches_run_inline_on_the_loop_and_larger_ones_on_the_device_thread() -> None:
+    async def scenario() -> None:
+        device = SpiralDevice()
+        async with running_logged(device, max_batch_rows=64, inline_max_rows=8) as (batcher, log):
+            small = [goals_of(1) for _ in range(5)]
+            results = await asyncio.gather(*(batcher.submit(g, "k") for g in small))
+            for goals, result in zip(small, results):
+                assert_result_matches(result, goals)
+                assert result.batch_rows == 5 and result.compute_s > 0
+            large = goals_of(9)
+            assert_result_matches(await batcher.submit(large, "k"), large)
+            edge = goals_of(8)
+            assert_result_matches(await batcher.submit(edge, "k"), edge)
+            stats = batcher.stats()
+        assert log.runs == [(5, "k", True), (9, "k", False), (8, "k", True)]
+        assert stats.batches == 3 and stats.rows == 22 and stats.alive
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
+def test_no_batch_runs_inline_while_another_is_in_flight() -> None:
+    # The rule for partial batches holds: rows that arrive while the device thread works wait
+    # for it, and form the next batch, which then runs inline.
+    async def scenario() -> None:
+        device = SpiralDevice(sleep_s=0.2)
+        async with running_logged(device, max_batch_rows=64, inline_max_rows=8) as (batcher, log):
+            busy = asyncio.create_task(batcher.submit(goals_of(9), "k", timeout_s=30.0))
+            await wait_until_running(device)
+            waiting = [goals_of(1) for _ in range(3)]
+            tasks = [asyncio.create_task(batcher.submit(g, "k", timeout_s=30.0)) for g in waiting]
+            await asyncio.sleep(0.05)
+            assert batcher.stats().queued_rows == 3  # not inline: a batch is in flight
+            for goals, result in zip(waiting, await asyncio.gather(*tasks)):
+                assert_result_matches(result, goals)
+            await busy
+        assert log.runs == [(9, "k", False), (3, "k", True)]
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
+def test_full_batches_formed_behind_an_inline_one_run_inline_in_order() -> None:
+    async def scenario() -> None:
+        device = SpiralDevice()
+        async with running_logged(device, max_batch_rows=1, inline_max_rows=1) as (batcher, log):
+            requests = [goals_of(1) for _ in range(6)]
+            results = await asyncio.gather(*(batcher.submit(g, "k") for g in requests))
+            for goals, result in zip(requests, results):
+                assert_result_matches(result, goals)
+            assert batcher.stats().batches == 6
+        assert log.runs == [(1, "k", True)] * 6
+        np.testing.assert_array_equal(np.concatenate([g for _, g in device.calls]),
+                                      np.concatenate(requests))
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
+def test_a_full_batch_behind_a_running_one_goes_to_the_device_thread() -> None:
+    # Inline, it would run on the loop while the device thread runs the first one.
+    async def scenario() -> None:
+        device = SpiralDevice(sleep_s=0.2)
+        async with running_logged(device, lambda key, rows: key != "slow", max_batch_rows=4,
+                                  inline_max_rows=4) as (batcher, log):
+            slow = asyncio.create_task(batcher.submit(goals_of(4), "slow", timeout_s=30.0))
+            await wait_until_running(device)
+            goals = goals_of(4)
+            assert_result_matches(await batcher.submit(goals, "fast", timeout_s=30.0), goals)
+            await slow
+        assert log.runs == [(4, "slow", False), (4, "fast", False)]
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
+def test_can_inline_decides_which_batches_may_run_on_the_loop() -> None:
+    asked: list[tuple[Hashable, int]] = []
+
+    def can_inline(key: Hashable, rows: int) -> bool:
+        asked.append((key, rows))
+        return key != "cold"
+
+    async def scenario() -> None:
+        device = SpiralDevice()
+        async with running_logged(device, can_inline, inline_max_rows=64) as (batcher, log):
+            for key in ("cold", "warm"):
+                goals = goals_of(2)
+                assert_result_matches(await batcher.submit(goals, key), goals)
+        assert log.runs == [(2, "cold", False), (2, "warm", True)]
+        assert asked == [("cold", 2), ("warm", 2)]
+
+    asyncio.run(scenario())
+    with pytest.raises(TypeError, match="can_inline must be callable"):
+        Batcher(SpiralDevice(), can_inline=3)  # type: ignore[arg-type]
+
+
+@pytest.mark.timeout(30)
+def test_a_failing_inline_batch_fails_only_its_own_requests() -> None:
+    async def scenario() -> None:
+        device = SpiralDevice(fail_with=ValueError)
+        async with running_logged(device, max_delay_s=0.02, inline_max_rows=64) as (batcher, log):
+            bad, good = goals_of(2, negative=True), goals_of(3)
+            outcomes = await asyncio.gather(batcher.submit(bad, "bad"),
+                                            batcher.submit(good, "good"),
+                                            return_exceptions=True)
+            assert isinstance(outcomes[0], RuntimeError)
+            assert isinstance(outcomes[0].__cause__, ValueError)
+            assert_result_matches(outcomes[1], good)
+            stats = batcher.stats()
+            assert stats.failed_batches == 1 and stats.batches == 1 and stats.alive
+        assert all(inline for _, _, inline in log.runs) and len(log.runs) == 2
 
     asyncio.run(scenario())

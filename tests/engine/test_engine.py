@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import threading
 
 import numpy as np
 import pytest
@@ -173,6 +174,40 @@ def test_colocated_threads_share_one_cpu_and_answer_the_same(planner):
     loop_cpus, device_cpus, _, free = asyncio.run(scenario(False))
     assert loop_cpus == device_cpus == everywhere
     for (a, _), (b, _) in zip(pinned, free):
+        np.testing.assert_array_equal(a.params, b.params)
+        np.testing.assert_array_equal(a.states, b.states)
+
+
+@pytest.mark.timeout(120)
+def test_inline_batches_run_on_the_loop_thread_and_answer_the_same(planner):
+    goals = _goals(24, 4)
+    real_run_bucket = planner.run_bucket
+
+    async def scenario(inline_max_rows: int):
+        loop_thread = threading.get_ident()
+        on_loop: list[bool] = []
+
+        def run_bucket(rows, variant):  # the real planner, watched
+            on_loop.append(threading.get_ident() == loop_thread)
+            return real_run_bucket(rows, variant)
+
+        engine = Engine(planner, BatcherConfig(inline_max_rows=inline_max_rows),
+                        warmup_variants=(VARIANT,))
+        await engine.start()
+        planner.run_bucket = run_bucket
+        try:
+            answers = [await engine.generate(goals[i:i + 1], VARIANT) for i in range(8)]
+            answers.append(await engine.generate(goals[8:], VARIANT))  # 16 rows
+        finally:
+            del planner.run_bucket
+            await engine.stop()
+        return on_loop, answers
+
+    on_loop, inline = asyncio.run(scenario(8))
+    assert on_loop == [True] * 8 + [False]
+    on_loop, threaded = asyncio.run(scenario(0))
+    assert not any(on_loop)
+    for (a, _), (b, _) in zip(inline, threaded):
         np.testing.assert_array_equal(a.params, b.params)
         np.testing.assert_array_equal(a.states, b.states)
 

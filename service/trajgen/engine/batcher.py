@@ -2,7 +2,8 @@
 
 Batches are formed and settled on the event loop; the device thread only runs them. It never
 touches a request: each object a request is made of stays on the event loop's thread (and CPU),
-which under many small requests saves more than the queue bookkeeping costs there.
+which under many small requests saves more than the queue bookkeeping costs there. Small batches
+may run on the event loop itself, when configured (BatcherConfig.inline_max_rows).
 
 Where a C compiler is found, setup.py compiles this module with mypyc: the event loop's share of
 a small request costs 15-20 % less (docs/architecture.md, "Compiled modules"). Its classes
@@ -91,6 +92,11 @@ class BatcherConfig:
       default_timeout_s: per-request deadline when the caller gives none, seconds.
       stall_after_s: the device thread counts as stuck (stats().alive is False) when it holds a
         batch and has finished none for this long; keep it above the slowest batch.
+      inline_max_rows: a batch of at most this many rows runs on the event loop itself, when the
+        device thread holds no batch and the Batcher's can_inline allows it, instead of on the
+        device thread; 0 (the default) never. It saves the two handoffs between threads of every batch
+        (on docs/benchmarks.md's virtual machine each wakes an idle CPU, which then runs cold)
+        but blocks the loop while the batch runs, and a batch that hangs there hangs the loop.
     """
 
     max_batch_rows: int = 4096
@@ -98,6 +104,7 @@ class BatcherConfig:
     max_queue_rows: int = 65536
     default_timeout_s: float = 1.0
     stall_after_s: float = 10.0
+    inline_max_rows: int = 0
 
     def __post_init__(self) -> None:
         # The values as given: compiled, an attribute read as its declared type is converted
@@ -111,6 +118,8 @@ class BatcherConfig:
         for name in ("default_timeout_s", "stall_after_s"):
             if not _is_real(values[name]) or values[name] <= 0:
                 raise ValueError(f"{name} must be a finite number > 0")
+        if not _is_int(values["inline_max_rows"]) or values["inline_max_rows"] < 0:
+            raise ValueError("inline_max_rows must be an integer >= 0")
 
 
 class BatchOutput(NamedTuple):
@@ -125,8 +134,11 @@ class BatchOutput(NamedTuple):
     padded_rows: int
 
 
-# (goals `(rows, 5)` float32, variant key) -> BatchOutput; called only on the device thread.
+# (goals `(rows, 5)` float32, variant key) -> BatchOutput; called on the device thread, or on the
+# event loop for a batch that runs inline (BatcherConfig.inline_max_rows), never on both at once.
 RunBatch = Callable[[np.ndarray, Hashable], BatchOutput]
+# (variant key, rows) -> whether a batch of them may run inline on the event loop.
+CanInline = Callable[[Hashable, int], bool]
 
 
 class Result(NamedTuple):
@@ -224,12 +236,13 @@ _Segment = tuple[_Request, int, int, int]
 
 
 class _Batch(NamedTuple):
-    """Rows handed to the device thread; formed and settled on the event loop."""
+    """Rows handed to the device thread (or run inline); formed and settled on the event loop."""
 
     key: Hashable
     segments: list[_Segment]
     rows: int
     goals: np.ndarray  # (rows, w) float32: the segments' rows, in order
+    inline: bool  # run on the event loop (BatcherConfig.inline_max_rows)
 
 
 class _Ran(NamedTuple):
@@ -393,15 +406,26 @@ class Batcher:
     (one batch at most), and runs whole: a request of it that expires or is cancelled is
     answered at once, its rows' results discarded.
 
+    With config.inline_max_rows, a small batch formed while the device thread holds none runs on
+    the event loop, in the iteration that forms it, and its requests are settled in the next
+    one. It counts as in flight until then, so the rules above hold: a partial batch waits for
+    it, and a full one may be formed behind it (and runs inline too).
+
     Args:
-      run_batch: the compiled computation; called only on the device thread.
+      run_batch: the compiled computation; called on the device thread (or inline).
       config: limits; see BatcherConfig.
+      can_inline: `(key, rows) -> bool`, asked before a batch within config.inline_max_rows runs
+        inline (the engine allows only buckets that are compiled); None allows every one.
     """
 
-    def __init__(self, run_batch: RunBatch, config: BatcherConfig = BatcherConfig()) -> None:
+    def __init__(self, run_batch: RunBatch, config: BatcherConfig = BatcherConfig(), *,
+                 can_inline: CanInline | None = None) -> None:
         if not callable(run_batch):
             raise TypeError("run_batch must be callable")
+        if can_inline is not None and not callable(can_inline):
+            raise TypeError("can_inline must be callable or None")
         self._run_batch = run_batch
+        self._can_inline = can_inline
         self._config = config
         self._state = _State.NEW
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -423,6 +447,7 @@ class Batcher:
         self._inbox: SimpleQueue[_Batch | None] = SimpleQueue()
         self._in_flight: collections.deque[_Batch] = collections.deque()  # handed over, unsettled
         self._in_flight_rows = 0
+        self._on_device = 0  # batches of _in_flight the device thread holds (the others ran inline)
         self._dispatch_handle: asyncio.Handle | None = None  # _dispatch_soon, scheduled
         self._delay_timer: asyncio.TimerHandle | None = None
         self._delay_until = math.inf
@@ -498,9 +523,10 @@ class Batcher:
                      if self._retire(r, _Outcome.STOPPED)])
         for by_key in self._queues.values():
             by_key.clear()
-        drained = not self._in_flight
+        drained = not self._on_device
         self._in_flight.clear()
         self._in_flight_rows = 0
+        self._on_device = 0
         self._deadlines.clear()
         self._inbox.put(None)  # behind any batch handed over: the thread exits after it
         if drained:  # otherwise it is still inside run_batch; a daemon, it exits when that returns
@@ -812,12 +838,27 @@ class Batcher:
             goals = np.concatenate([request.goals if stop - start == request.rows
                                     else request.goals[start:stop]
                                     for request, start, stop, _ in segments])
-            batch = _Batch(head.key, segments, goals.shape[0], goals)
+            rows = goals.shape[0]
+            # Not while the device thread holds a batch: batches finish in the order formed.
+            inline = not self._on_device and self._runs_inline(head.key, rows)
+            batch = _Batch(head.key, segments, rows, goals, inline)
             if not self._in_flight:
                 self._progress_at = now
             self._in_flight.append(batch)
-            self._in_flight_rows += batch.rows
-            self._inbox.put(batch)
+            self._in_flight_rows += rows
+            if inline:
+                assert self._loop is not None
+                self._loop.call_soon(self._finish, batch, self._run(batch))
+            else:
+                self._on_device += 1
+                self._inbox.put(batch)
+
+    def _runs_inline(self, key: Hashable, rows: int) -> bool:
+        """A batch of `rows` rows of `key` is small enough to run on the event loop, and
+        can_inline allows it."""
+        if rows > self._config.inline_max_rows:
+            return False
+        return self._can_inline is None or bool(self._can_inline(key, rows))
 
     def _delay_until_due(self, due: float) -> None:
         """Dispatch again at `due`, the head's end of its batching delay (unless due sooner)."""
@@ -842,6 +883,8 @@ class Batcher:
         assert in_flight and in_flight[0] is batch, "batches finish in the order handed over"
         in_flight.popleft()
         self._in_flight_rows -= batch.rows
+        if not batch.inline:
+            self._on_device -= 1
         self._progress_at = ran.finished
         # The next batch first: the device works while the loop settles this one's requests.
         if self._queued_rows:
@@ -907,7 +950,8 @@ class Batcher:
             pass  # the loop is closed: nobody is waiting any more
 
     def _run(self, batch: _Batch) -> _Ran:
-        """Device thread: run one batch; a failing batch fails only its own requests."""
+        """Run one batch (on the device thread, or inline); a failing batch fails only its own
+        requests."""
         started = time.monotonic()
         try:
             output = self._run_batch(batch.goals, batch.key)

@@ -53,7 +53,8 @@ class Engine:
         self.colocate_threads = colocate_threads
         self._loop_cpu: frozenset[int] | None = None  # while the loop thread is pinned: its CPU
         self.metrics = metrics or EngineMetrics()
-        self.batcher = Batcher(self._run_batch, config)
+        # Inline batches (config.inline_max_rows) only where compiled: never a compile on the loop.
+        self.batcher = Batcher(self._run_batch, config, can_inline=planner.is_warm)
         self.metrics.queue_rows.set_function(lambda: self.batcher.queued_rows)
         self._tally = self.metrics.requests
         # New variants compile here, one at a time, never on the batcher's device thread.
@@ -64,7 +65,7 @@ class Engine:
         self._rows_padded = 0
 
     def _run_batch(self, goals: np.ndarray, variant: Variant) -> BatchOutput:
-        """Runs on the batcher's device thread only."""
+        """Runs on the batcher's device thread, or inline on the event loop (never both at once)."""
         arrays, padded = self.planner.run_bucket(goals, variant)
         self.metrics.batch_rows.observe(len(goals))
         self._rows_done += len(goals)

@@ -656,6 +656,12 @@ def reading(r: dict, e: dict) -> str:
         "difference is the handoff between CPUs (an idle CPU woken for each request runs cold). "
         "Both engines gain from colocation, the unbatched one most, so its batching ratio is "
         "lower.",
+        f"- With inline_max_rows={INLINE_MAX_ROWS} a batch of up to that many rows runs on the "
+        "event loop when the device thread holds none, so no handoff between threads is left: "
+        f"{e['batched inline']['goals_per_s'] / b['goals_per_s']:.2f}x the default's batched "
+        f"rate and {e['single inline']['goals_per_s'] / s['goals_per_s']:.2f}x its "
+        "max_batch_rows=1 rate, and its batching ratio is lower still. (Served, it did not pay: "
+        "docs/service.md.)",
         f"- On {e['event_loop']} against asyncio's own loop the batched path ran "
         f"{b['goals_per_s'] / e['batched asyncio']['goals_per_s']:.2f}x and the max_batch_rows=1 "
         f"path {e['single']['goals_per_s'] / e['single asyncio']['goals_per_s']:.2f}x as fast. "

@@ -659,7 +659,7 @@ def reading(r: dict, e: dict) -> str:
         f"- With inline_max_rows={INLINE_MAX_ROWS} a batch of up to that many rows runs on the "
         "event loop when the device thread holds none, so no handoff between threads is left: "
         f"{e['batched inline']['goals_per_s'] / b['goals_per_s']:.2f}x the default's batched "
-        f"rate and {e['single inline']['goals_per_s'] / s['goals_per_s']:.2f}x its "
+        f"rate and {e['single inline']['goals_per_s'] / e['single']['goals_per_s']:.2f}x its "
         "max_batch_rows=1 rate, and its batching ratio is lower still. (Served, it did not pay: "
         "docs/service.md.)",
         f"- On {e['event_loop']} against asyncio's own loop the batched path ran "

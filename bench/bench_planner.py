@@ -380,7 +380,8 @@ def measure_engine(planner, pool: list[np.ndarray], reps: dict, setups: dict = S
                 into["compute_ms"].append(timing.compute_ms)
 
     async def turn(suffix: str, colocate: bool, inline_max_rows: int) -> None:
-        engines = {name: Engine(planner, dataclasses.replace(config, inline_max_rows=inline_max_rows),
+        engines = {name: Engine(planner,
+                                dataclasses.replace(config, inline_max_rows=inline_max_rows),
                                 warmup_variants=(variant,), colocate_threads=colocate)
                    for name, (config, _, _) in loads.items()}
         for engine in engines.values():
@@ -584,27 +585,21 @@ def build_rows(r: dict, e: dict, cold: dict) -> list[tuple[str, str, str, str]]:
                  f"{b['goals_per_s'] / s['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
                  f"{max(ratios):.1f}x)", f">= {TARGET_BATCHING:.0f}x",
                  verdict(b["goals_per_s"] / s["goals_per_s"] >= TARGET_BATCHING)))
-    bc, sc, ratios = e["batched colocated"], e["single colocated"], e["round_ratios colocated"]
-    rows.append(("   the same ratio, colocated",
-                 f"{bc['goals_per_s'] / sc['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
-                 f"{max(ratios):.1f}x)", "", ""))
-    rows.append(("   colocated / default placement",
-                 f"batched {bc['goals_per_s'] / b['goals_per_s']:.2f}x, max_batch_rows=1 "
-                 f"{sc['goals_per_s'] / s['goals_per_s']:.2f}x", "", ""))
-    bi, si, ratios = e["batched inline"], e["single inline"], e["round_ratios inline"]
-    rows.append(("   the same ratio, inline",
-                 f"{bi['goals_per_s'] / si['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
-                 f"{max(ratios):.1f}x)", "", ""))
-    rows.append(("   inline / default",
-                 f"batched {bi['goals_per_s'] / b['goals_per_s']:.2f}x, max_batch_rows=1 "
-                 f"{si['goals_per_s'] / s['goals_per_s']:.2f}x", "", ""))
-    ba, sa, ratios = e["batched asyncio"], e["single asyncio"], e["round_ratios asyncio"]
-    rows.append(("   the same ratio, asyncio's own event loop",
-                 f"{ba['goals_per_s'] / sa['goals_per_s']:.1f}x (rounds {min(ratios):.1f}x to "
-                 f"{max(ratios):.1f}x)", "", ""))
-    rows.append((f"   {event_loop} / asyncio's own event loop",
-                 f"batched {b['goals_per_s'] / ba['goals_per_s']:.2f}x, max_batch_rows=1 "
-                 f"{s['goals_per_s'] / sa['goals_per_s']:.2f}x", "", ""))
+    def setup_rows(suffix: str, name: str, versus: str, default_first: bool = False) -> list:
+        """A setup's batching ratio, and its rates over the default's (or, default_first, the
+        default's over its)."""
+        bx, sx, rounds = e["batched" + suffix], e["single" + suffix], e["round_ratios" + suffix]
+        (bn, sn), (bd, sd) = ((b, s), (bx, sx)) if default_first else ((bx, sx), (b, s))
+        return [(f"   the same ratio, {name}",
+                 f"{bx['goals_per_s'] / sx['goals_per_s']:.1f}x (rounds {min(rounds):.1f}x to "
+                 f"{max(rounds):.1f}x)", "", ""),
+                (f"   {versus}", f"batched {bn['goals_per_s'] / bd['goals_per_s']:.2f}x, "
+                 f"max_batch_rows=1 {sn['goals_per_s'] / sd['goals_per_s']:.2f}x", "", "")]
+
+    rows += setup_rows(" colocated", "colocated", "colocated / default placement")
+    rows += setup_rows(" inline", "inline", "inline / default")
+    rows += setup_rows(" asyncio", "asyncio's own event loop",
+                       f"{event_loop} / asyncio's own event loop", default_first=True)
     rows += [
         ("6. cold start (fresh process): `Planner.load()` + warm-up of every bucket "
          f"{tuple(cold['buckets'])}",

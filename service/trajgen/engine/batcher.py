@@ -94,9 +94,10 @@ class BatcherConfig:
         batch and has finished none for this long; keep it above the slowest batch.
       inline_max_rows: a batch of at most this many rows runs on the event loop itself, when the
         device thread holds no batch and the Batcher's can_inline allows it, instead of on the
-        device thread; 0 (the default) never. It saves the two handoffs between threads of every batch
-        (on docs/benchmarks.md's virtual machine each wakes an idle CPU, which then runs cold)
-        but blocks the loop while the batch runs, and a batch that hangs there hangs the loop.
+        device thread; 0 (the default) never. It saves the two handoffs between threads of each
+        batch (on docs/benchmarks.md's virtual machine each wakes an idle CPU, which then runs
+        cold) but blocks the loop while the batch runs, and a batch that hangs there hangs the
+        loop. In process it paid; served over gRPC it did not (docs/service.md).
     """
 
     max_batch_rows: int = 4096
@@ -886,7 +887,8 @@ class Batcher:
         if not batch.inline:
             self._on_device -= 1
         self._progress_at = ran.finished
-        # The next batch first: the device works while the loop settles this one's requests.
+        # The next batch first: the device works while the loop settles this one's requests
+        # (an inline one runs here, before them).
         if self._queued_rows:
             self._dispatch()
         compute_s = ran.finished - ran.started

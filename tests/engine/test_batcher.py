@@ -611,8 +611,9 @@ def test_cancelled_requests_leave_the_queue_and_never_run() -> None:
 
 @pytest.mark.timeout(30)
 @pytest.mark.parametrize("rows", [2, 6])  # in one piece, and split over two batches
+@pytest.mark.parametrize("inline_max_rows", [0, 4])  # batches on the device thread, or inline
 def test_a_cancel_that_lands_just_before_the_results_spares_the_rest_of_the_batch(
-        rows: int) -> None:
+        rows: int, inline_max_rows: int) -> None:
     # The task is cancelled (its future with it) in the loop iteration that settles the batch,
     # before the task itself has heard: its result is dropped, its batch-mates get theirs.
     async def scenario() -> None:
@@ -627,7 +628,8 @@ def test_a_cancel_that_lands_just_before_the_results_spares_the_rest_of_the_batc
                 return output
 
         device = CancellingDevice()
-        async with running(device, max_batch_rows=4, max_delay_s=0.0) as batcher:
+        async with running(device, max_batch_rows=4, max_delay_s=0.0,
+                           inline_max_rows=inline_max_rows) as batcher:
             first, second = goals_of(rows), goals_of(1)
             victim.append(asyncio.create_task(batcher.submit(first, "k")))
             mate = asyncio.create_task(batcher.submit(second, "k"))
@@ -643,11 +645,13 @@ def test_a_cancel_that_lands_just_before_the_results_spares_the_rest_of_the_batc
 
 
 @pytest.mark.timeout(30)
-def test_survives_a_storm_of_cancellations_and_tiny_deadlines() -> None:
+@pytest.mark.parametrize("inline_max_rows", [0, 64])  # batches on the device thread, or inline
+def test_survives_a_storm_of_cancellations_and_tiny_deadlines(inline_max_rows: int) -> None:
     async def scenario() -> None:
         rng = random.Random(7)
         device = SpiralDevice(sleep_s=0.002)
-        async with running(device, max_batch_rows=64, max_delay_s=0.001) as batcher:
+        async with running(device, max_batch_rows=64, max_delay_s=0.001,
+                           inline_max_rows=inline_max_rows) as batcher:
 
             async def one(goals: np.ndarray, timeout_s: float, cancel_after: float | None) -> Any:
                 task = asyncio.create_task(batcher.submit(goals, rng.choice("ab"),

@@ -748,10 +748,11 @@ def test_output_with_wrong_row_count_fails_the_batch() -> None:
 
 
 @pytest.mark.timeout(30)
-def test_stop_finishes_queued_work_then_refuses() -> None:
+@pytest.mark.parametrize("inline_max_rows", [0, 64])  # batches on the device thread, or inline
+def test_stop_finishes_queued_work_then_refuses(inline_max_rows: int) -> None:
     async def scenario() -> None:
         device = SpiralDevice(sleep_s=0.05)
-        batcher = Batcher(device, BatcherConfig(max_delay_s=0.0))
+        batcher = Batcher(device, BatcherConfig(max_delay_s=0.0, inline_max_rows=inline_max_rows))
         await batcher.start()
         requests = [(f"key-{i}", goals_of(2)) for i in range(5)]
         tasks = [asyncio.create_task(batcher.submit(g, k)) for k, g in requests]

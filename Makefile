@@ -53,6 +53,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_solver.py
 	$(PY) bench/bench_planner.py
 	$(PY) bench/bench_compiled.py
+	$(PY) bench/bench_ratio.py
 	$(PY) bench/bench_service.py
 	$(PY) bench/bench_optimize.py
 

@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -25,7 +23,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_solver  # noqa: E402
-from bench_solver import DOC, ROOT, command_line, machine, source_revision  # noqa: E402
+from bench_solver import (  # noqa: E402
+    DOC,
+    ROOT,
+    command_line,
+    machine,
+    machine_bullet,
+    run_json_child,
+    source_revision,
+)
 
 SECTION = "## Batcher: compiled by mypyc vs its Python source"
 # trajgen.engine.PURE_PYTHON_ENV, not imported: importing trajgen starts JAX, which this parent
@@ -54,9 +60,7 @@ def run_child(pure: bool, reps_name: str, rounds: int) -> dict:
     if pure:
         env[PURE_PYTHON_ENV] = "1"
     code = CHILD.format(bench=str(Path(__file__).resolve().parent), reps=reps_name, rounds=rounds)
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True, timeout=900)
-    result = json.loads(out.stdout.strip().splitlines()[-1])
+    result = run_json_child(code, env)
     if result["compiled"] == pure:
         raise SystemExit(f"the child ran the {'compiled' if pure else 'source'} batcher, "
                          f"not the {'source' if pure else 'compiled'} one: is it built?")
@@ -131,9 +135,7 @@ its Python source (`TRAJGEN_PURE_PYTHON=1`) in the engine, as `trajgen serve` ru
 - Command: `{command_line()}`
 - Date: {date}; the whole run took {elapsed:.0f} s
 - Source: {revision}
-- Machine: {info['platform']}, Python {info['python']}, os.cpu_count() = {info['cpu_count']},
-  CPU "{info['cpu_model']}"; 1-minute load average {load:.1f} when the run started and
-  {load_end:.1f} when it ended (the machine is shared with other work)
+{machine_bullet(info, load, load_end)}
 - Method: `bench_planner.measure_engine` with {reps['engine_rounds']} rounds, default setup only,
   in {2 * reps['pairs']} child processes that took turns ({reps['pairs']} pairs, the order
   alternating); each figure is the median over a variant's children of their median round

@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_solver  # noqa: E402
-from bench_solver import command_line, machine, source_revision  # noqa: E402
+from bench_solver import command_line, machine, machine_bullet, source_revision  # noqa: E402
 
 SECTION = "## Goal optimisation: one gradient step for 64 candidate goals"
 GOALS = 64
@@ -167,7 +167,6 @@ def main(argv: list[str] | None = None) -> int:
     print("\n".join(table))
 
     info = machine()
-    busy = max(load, load_end) > (info["cpu_count"] or 1)
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     section = f"""{SECTION}
 
@@ -180,10 +179,7 @@ plain `Planner.generate` of the same {GOALS} goals as the baseline, in the same 
 - Command: `{command_line()}`
 - Date: {date}; the whole run took {elapsed:.0f} s
 - Source: {revision}
-- Machine: {info['platform']}, Python {info['python']}, os.cpu_count() = {info['cpu_count']},
-  CPU "{info['cpu_model']}"; 1-minute load average {load:.1f} when the run started and
-  {load_end:.1f} when it ended (the machine is shared with other work{
-      "; the load was above the core count, so treat the figures as +-30 %" if busy else ""})
+{machine_bullet(info, load, load_end)}
 - jax {info['jax']} (backend: {info['jax_backend']}), numpy {info['numpy']}
 - Timing: `time.perf_counter` around calls returning numpy arrays, one untimed compiling call
   first, {reps['rounds']} interleaved rounds; medians (best in brackets).

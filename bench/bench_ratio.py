@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -26,7 +24,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_solver  # noqa: E402
 from bench_planner import INLINE_MAX_ROWS, TARGET_BATCHING  # noqa: E402  (no JAX backend here)
-from bench_solver import DOC, ROOT, command_line, machine, source_revision  # noqa: E402
+from bench_solver import (  # noqa: E402
+    DOC,
+    ROOT,
+    command_line,
+    machine,
+    machine_bullet,
+    run_json_child,
+    source_revision,
+)
 
 SECTION = "## Engine: the batching ratio over repeated runs"
 FULL = {"runs": 8, "engine_rounds": 15}
@@ -51,9 +57,7 @@ def run_child(reps_name: str, rounds: int) -> dict:
     """One fresh process: suffix -> load -> bench_planner's figures."""
     code = CHILD.format(bench=str(Path(__file__).resolve().parent), reps=reps_name,
                         rounds=rounds, suffixes=tuple(SETUP_NAMES))
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, timeout=900)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return run_json_child(code)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,9 +115,7 @@ method).
 - Command: `{command_line()}`
 - Date: {date}; the whole run took {elapsed:.0f} s
 - Source: {revision}
-- Machine: {info['platform']}, Python {info['python']}, os.cpu_count() = {info['cpu_count']},
-  CPU "{info['cpu_model']}"; 1-minute load average {load:.1f} when the run started and
-  {load_end:.1f} when it ended (the machine is shared with other work)
+{machine_bullet(info, load, load_end)}
 - Method: each run is `bench_planner.measure_engine` with {reps['engine_rounds']} rounds in which
   the setups and loads take turns; its goals/s are the median round's.
 

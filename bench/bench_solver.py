@@ -396,6 +396,29 @@ def write_section(text: str) -> None:
     DOC.write_text(new)
 
 
+def machine_bullet(info: dict, load: float, load_end: float) -> str:
+    """The "- Machine:" line of a section: `machine()`'s platform and CPU, the 1-minute load
+    average when the run started and ended, and a warning when it exceeded the core count."""
+    busy = max(load, load_end) > (info["cpu_count"] or 1)
+    return (f"- Machine: {info['platform']}, Python {info['python']}, os.cpu_count() = "
+            f"{info['cpu_count']},\n  CPU \"{info['cpu_model']}\"; 1-minute load average "
+            f"{load:.1f} when the run started and\n  {load_end:.1f} when it ended (the machine is "
+            "shared with other work"
+            + ("; the load was above the core count, so treat the figures as +-30 %" if busy
+               else "") + ")")
+
+
+def run_json_child(code: str, env: dict[str, str] | None = None) -> dict:
+    """Run `python -c code` in a fresh process (env: its environment, default this one's) and
+    return the JSON object its last line of output holds."""
+    import json
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, timeout=900)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def command_line() -> str:
     exe = Path(sys.executable)
     try:

@@ -119,10 +119,14 @@ def goals_of(n: int, *, negative: bool = False) -> np.ndarray:
 
 
 def assert_result_matches(result: Result, goals: np.ndarray) -> None:
-    """The result equals the computation applied to that request alone, row for row."""
+    """The result equals the computation applied to that request alone, row for row, with the
+    request's shapes (a 1-row request gets `(1, ...)` arrays)."""
     assert isinstance(result, Result)
-    np.testing.assert_array_equal(result.arrays["x"], goals[:, 0])
-    np.testing.assert_allclose(result.arrays["endpoint"], _compute(goals), rtol=1e-6, atol=1e-6)
+    assert result.names == ("endpoint", "x") and len(result.values) == 2
+    assert result.arrays == dict(zip(result.names, result.values))
+    np.testing.assert_array_equal(result.arrays["x"], goals[:, 0], strict=True)
+    np.testing.assert_allclose(result.arrays["endpoint"], _compute(goals), rtol=1e-6, atol=1e-6,
+                               strict=True)
 
 
 @contextlib.asynccontextmanager
@@ -279,6 +283,53 @@ def test_small_requests_submitted_together_share_one_device_call(max_delay_s: fl
             assert_result_matches(result, goals)
             assert result.batch_rows == count
         assert device.batch_sizes() == [count]
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
+def test_one_row_and_longer_requests_in_one_batch_get_their_own_rows() -> None:
+    """A batch of only 1-row requests cuts its rows' views at once; a batch with a longer one
+    slices each request's rows. Both give each request its rows, in its shape."""
+    async def scenario() -> None:
+        device = SpiralDevice(sleep_s=0.05)
+        async with running(device, max_batch_rows=64, max_delay_s=0.0) as batcher:
+            first = asyncio.ensure_future(batcher.submit(goals_of(1), "k"))
+            await asyncio.sleep(0.01)  # the device holds the first batch; these queue behind it
+            ones = [goals_of(1) for _ in range(5)]
+            results = await asyncio.gather(*(batcher.submit(g, "k") for g in ones))
+            mixed = [goals_of(1), goals_of(3), goals_of(1)]
+            mixed_results = await asyncio.gather(*(batcher.submit(g, "k") for g in mixed))
+            await first
+        assert device.batch_sizes() == [1, 5, 5]
+        for result, goals in zip(results + mixed_results, ones + mixed):
+            assert_result_matches(result, goals)
+            assert result.batch_rows == 5
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
+def test_split_request_whose_batches_return_different_arrays_fails_alone() -> None:
+    calls = 0
+
+    def device(goals: np.ndarray, key: Hashable) -> BatchOutput:
+        nonlocal calls
+        calls += 1
+        name = "x" if calls == 1 else "other"
+        return BatchOutput({name: goals[:, 0].copy()}, goals.shape[0])
+
+    async def scenario() -> None:
+        batcher = Batcher(device, BatcherConfig(max_batch_rows=4, max_delay_s=0.0))
+        await batcher.start()
+        try:
+            with pytest.raises(RuntimeError, match="could not reassemble a split request"):
+                await batcher.submit(goals_of(6), "k")
+            later = await batcher.submit(goals_of(2), "k")  # the batcher goes on
+        finally:
+            await batcher.stop(grace_s=2.0)
+        assert later.names == ("other",) and later.values[0].shape == (2,)
+        assert batcher.stats().failed_batches == 0
 
     asyncio.run(scenario())
 

@@ -9,8 +9,8 @@ import pytest
 
 from tests.helpers import reference_endpoint_batch
 from trajgen import InvalidRequest, VehicleProfile
-from trajgen.engine.planner import Planner, Variant, build_plan_fn
-from trajgen.limits import SERVING_TOLERANCE
+from trajgen.engine.planner import Plan, Planner, Variant, build_plan_fn
+from trajgen.limits import DEFAULT_VEHICLE, SERVING_TOLERANCE
 
 GOALS = np.array([
     [5.0, 1.0, 0.2, 0.0, 0.0],
@@ -112,6 +112,27 @@ def test_no_compilation_after_warmup():
     # a request larger than the largest bucket is split and reassembled in order
     big = planner.generate(np.tile(GOALS, (1100, 1)), num_samples=20)
     np.testing.assert_allclose(big.params[-4:], planner.generate(GOALS, num_samples=20).params, atol=1e-6)
+
+
+def test_equal_variants_share_a_function_and_outputs_come_in_plan_order(planner):
+    """A transport builds a new Variant per request: an equal one finds the compiled function.
+    run_bucket's arrays come in Plan's field order, which Plan.of builds positionally; any other
+    order is built by name, to the same Plan."""
+    first = Variant(num_samples=20, jacobians=True)
+    again = Variant(20, True, 0, VehicleProfile(*DEFAULT_VEHICLE))
+    assert first == again and hash(first) == hash(again) and first is not again
+    planner.warmup([first])
+    compiled = planner.compiles
+    assert planner.is_warm(again)
+    arrays, _ = planner.run_bucket(GOALS.astype(np.float32), again)
+    assert planner.compiles == compiled
+    assert list(arrays) == list(Plan._fields[:8])  # the plain outputs, then both Jacobians
+    plan = Plan.of(tuple(arrays), tuple(arrays.values()))
+    reordered = dict(reversed(list(arrays.items())))
+    by_name = Plan.of(tuple(reordered), tuple(reordered.values()))
+    for built in (plan, by_name):
+        assert all(built._asdict()[name] is array for name, array in arrays.items())
+        assert built.controls is None and built.jacobian_controls is None
 
 
 @pytest.mark.parametrize("kwargs, field", [

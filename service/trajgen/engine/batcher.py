@@ -146,16 +146,25 @@ class Result(NamedTuple):
     """The answer to one submit.
 
     Attributes:
-      arrays: name -> array with leading dimension n = the request's rows, in the request's order.
+      names: the names of run_batch's arrays, in its order.
+      values: one array per name, each with leading dimension n = the request's rows, in the
+        request's order. (Tuples, not a dict: a dict per request costs the event loop more than
+        a small request's share of its batch.)
       queue_s: seconds from submit to the start of the first batch that ran it.
       compute_s: device seconds of the batches that ran it (summed when it was split).
       batch_rows: rows of the largest batch it ran in.
     """
 
-    arrays: dict[str, np.ndarray]
+    names: tuple[str, ...]
+    values: tuple[np.ndarray, ...]
     queue_s: float
     compute_s: float
     batch_rows: int
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        """name -> array (a new dict each time)."""
+        return dict(zip(self.names, self.values))
 
 
 class BatcherStats(NamedTuple):
@@ -205,6 +214,10 @@ class _Outcome(enum.Enum):
     STOPPED = "stopped"
 
 
+# (names, values) of some rows of a request: a Result's arrays, before they are whole.
+_Piece = tuple[tuple[str, ...], tuple[np.ndarray, ...]]
+
+
 @dataclasses.dataclass(eq=False, slots=True)
 class _Request:
     """One submit. Fields after `future` change on the event loop, as the batcher serves it.
@@ -224,7 +237,7 @@ class _Request:
     future: asyncio.Future[Result]
     next_row: int = 0  # rows handed to batches so far
     outcome: _Outcome | None = None
-    pieces: list[dict[str, np.ndarray]] | None = None  # of a split request, once rows ran
+    pieces: list[_Piece] | None = None  # of a split request, once rows ran
     rows_done: int = 0
     queue_s: float | None = None
     compute_s: float = 0.0
@@ -250,14 +263,16 @@ class _Ran(NamedTuple):
     """What the device thread hands back for a batch.
 
     Attributes:
-      arrays: name -> `(rows, ...)` numpy copy of run_batch's output (empty when it failed).
+      names: the names of run_batch's arrays (empty when it failed).
+      values: `(rows, ...)` numpy copies of its arrays, one per name.
       padded_rows: rows executed, padding included.
       error: the exception for the batch's requests, or None.
       started: time.monotonic() when run_batch was called.
       finished: time.monotonic() when its outputs were on the host.
     """
 
-    arrays: dict[str, np.ndarray]
+    names: tuple[str, ...]
+    values: tuple[np.ndarray, ...]
     padded_rows: int
     error: Exception | None
     started: float
@@ -376,12 +391,14 @@ def _assemble(request: _Request) -> Result:
     """Concatenate the pieces of a finished request, in row order."""
     pieces = request.pieces
     assert pieces, "a finished split request has pieces"
-    if len(pieces) == 1:
-        arrays = pieces[0]
-    else:
-        arrays = {name: np.concatenate([p[name] for p in pieces]) for name in pieces[0]}
+    names, values = pieces[0]
+    if any(piece_names != names for piece_names, _ in pieces):
+        raise ValueError(f"its batches returned different arrays: {[p[0] for p in pieces]}")
+    if len(pieces) > 1:
+        values = tuple(np.concatenate(parts) for parts in zip(*(p[1] for p in pieces)))
     return Result(
-        arrays=arrays,
+        names=names,
+        values=values,
         queue_s=request.queue_s if request.queue_s is not None else 0.0,
         compute_s=request.compute_s,
         batch_rows=request.batch_rows,
@@ -902,17 +919,26 @@ class Batcher:
             self._rows += batch.rows
             self._padded_rows += ran.padded_rows
             self._record_timing(compute_s, batch.rows)
-            items = ran.arrays.items()
-            for request, start, stop, offset in batch.segments:
+            names, values = ran.names, ran.values
+            segments = batch.segments
+            # Views of the copy. When every segment is one row (small requests), each array's
+            # row views are cut at once, in C: cheaper for the loop than slicing row by row.
+            one_row_views = (list(zip(*[list(a[:, None]) for a in values]))
+                             if values and len(segments) == batch.rows else None)
+            for request, start, stop, offset in segments:
                 if request.outcome is not None or request.future.done():
                     # cancelled, expired or stopped meanwhile (a done future with no outcome: its
                     # task was cancelled and will retire it when told): discard
                     continue
                 rows = stop - start
-                piece = {name: a[offset:offset + rows] for name, a in items}  # views of the copy
+                if one_row_views is not None:
+                    piece: tuple[np.ndarray, ...] = one_row_views[offset]
+                else:
+                    piece = tuple([a[offset:offset + rows] for a in values])
                 if rows == request.rows:  # in one piece
                     request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
-                    request.future.set_result(Result(piece, ran.started - request.submitted_at,
+                    request.future.set_result(Result(names, piece,
+                                                     ran.started - request.submitted_at,
                                                      compute_s, batch.rows))
                     continue
                 if request.queue_s is None:
@@ -921,7 +947,7 @@ class Batcher:
                 request.batch_rows = max(request.batch_rows, batch.rows)
                 if request.pieces is None:
                     request.pieces = []
-                request.pieces.append(piece)
+                request.pieces.append((names, piece))
                 request.rows_done += rows
                 if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
                     self._settle_split(request)
@@ -960,12 +986,13 @@ class Batcher:
             # For jax outputs np.asarray is the device-to-host copy, so it is timed as device work.
             arrays, padded_rows = _check_output(output, batch.rows)
         except Exception as exc:
-            return _Ran({}, batch.rows, _batch_error(exc, batch.rows), started, time.monotonic())
+            return _Ran((), (), batch.rows, _batch_error(exc, batch.rows), started,
+                        time.monotonic())
         finished = time.monotonic()
         # Copy the outputs once per array (run_batch may reuse its buffers next batch); each
         # request gets views of its rows, cut on the event loop.
-        return _Ran({name: a.copy() for name, a in arrays.items()}, padded_rows, None, started,
-                    finished)
+        return _Ran(tuple(arrays), tuple([a.copy() for a in arrays.values()]), padded_rows, None,
+                    started, finished)
 
     def _device_loop(self) -> None:
         """Body of the device thread: run the batches handed over until told to stop (None)."""

@@ -172,7 +172,7 @@ class Engine:
             self._tally.count(type(exc).__name__)
             raise
         self._tally.answered(len(rows), result.queue_s, result.compute_s)
-        plan = Plan(**result.arrays)
+        plan = Plan.of(result.names, result.values)
         return plan, Timing(result.queue_s * 1e3, result.compute_s * 1e3, result.batch_rows)
 
     def _check_ready(self) -> None:

@@ -10,11 +10,9 @@ function returns the controls and dynamic-limit flags too (`trajgen.core.profile
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -53,9 +51,12 @@ from trajgen.model.predict import (
 Array = jax.Array
 
 
-@dataclass(frozen=True)
-class Variant:
+class Variant(NamedTuple):
     """What a compiled planner function computes besides the params (hashable: a cache key).
+
+    A tuple, so hashing and comparing one run in C: every request looks its variant up several
+    times (the planner's caches, the batcher's queues), and a transport builds a new, equal
+    Variant for each request.
 
     Attributes:
       num_samples: states per trajectory (0 = none, else >= 2).
@@ -71,19 +72,6 @@ class Variant:
     refine_steps: int = 0
     vehicle: VehicleProfile = DEFAULT_VEHICLE
     speed_profile: profile.Kind = profile.Kind.NONE
-
-    def __hash__(self) -> int:
-        """Hash of the fields, computed once: every request looks its variant up several times."""
-        try:
-            return self.__dict__["_hash"]
-        except KeyError:
-            value = hash(tuple(getattr(self, f.name) for f in dataclasses.fields(self)))
-            object.__setattr__(self, "_hash", value)
-            return value
-
-    def __getstate__(self) -> dict:
-        """Pickles without the cached hash (an enum's hash differs between processes)."""
-        return {k: v for k, v in self.__dict__.items() if k != "_hash"}
 
     @property
     def row_width(self) -> int:
@@ -142,6 +130,15 @@ class Plan(NamedTuple):
     limit_violated: np.ndarray | None = None
     violation_arc_length: np.ndarray | None = None
     jacobian_controls: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, names: tuple[str, ...], values: tuple[np.ndarray, ...]) -> Plan:
+        """The Plan of named arrays, e.g. `run_bucket`'s. Names that are the first fields in
+        order (`run_bucket` gives them in field order, and without Jacobians or controls they
+        are the first six) take the positional path, which costs a small request less."""
+        if names == cls._fields[:len(names)]:
+            return cls(*values)
+        return cls(**dict(zip(names, values)))
 
 
 def _native_endpoint_and_jacobian(params: Array) -> tuple[Array, Array]:
@@ -484,7 +481,7 @@ class Planner:
           rows: `(n, variant.row_width)` float32 (goals, then the profile's numbers), n <= max
             bucket.
         Returns:
-          (arrays with leading dim n, padded rows).
+          (arrays with leading dim n, in Plan's field order; padded rows).
         """
         if rows.ndim != 2 or rows.shape[1] != variant.row_width:
             raise ValueError(f"rows must have shape (n, {variant.row_width}) for this variant, "
@@ -498,7 +495,8 @@ class Planner:
         out = fn(self.serving_weights, np.ascontiguousarray(padded, np.float32))
         if fn._cache_size() != before:
             self.compiles += 1
-        return {k: np.asarray(v)[:n] for k, v in out.items()}, size
+        # jit returns a dict in sorted key order; Plan's order lets Plan.of take its fast path
+        return {k: np.asarray(out[k])[:n] for k in Plan._fields if k in out}, size
 
     def warmup(self, variants: list[Variant] | None = None, *, rows: int | None = None) -> None:
         """Compile each variant (default: the plain default variant) for every bucket, or only

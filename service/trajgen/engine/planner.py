@@ -141,6 +141,11 @@ class Plan(NamedTuple):
         return cls(**dict(zip(names, values)))
 
 
+def _plan_rank(name: str) -> int:
+    """Where an output goes in Plan's field order (a name that is not a field: last)."""
+    return Plan._fields.index(name) if name in Plan._fields else len(Plan._fields)
+
+
 def _native_endpoint_and_jacobian(params: Array) -> tuple[Array, Array]:
     """`spiral.endpoint_and_jacobian` from the native sampler (its 2-state quadrature; values
     only, not differentiable): params `(5,)` -> endpoint `(3,)`, jacobian `(3, 5)`."""
@@ -496,7 +501,7 @@ class Planner:
         if fn._cache_size() != before:
             self.compiles += 1
         # jit returns a dict in sorted key order; Plan's order lets Plan.of take its fast path
-        return {k: np.asarray(out[k])[:n] for k in Plan._fields if k in out}, size
+        return {k: np.asarray(out[k])[:n] for k in sorted(out, key=_plan_rank)}, size
 
     def warmup(self, variants: list[Variant] | None = None, *, rows: int | None = None) -> None:
         """Compile each variant (default: the plain default variant) for every bucket, or only

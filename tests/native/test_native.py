@@ -178,6 +178,34 @@ def test_goal_params_kernel_equals_the_jax_network_and_columns_in_float64(model)
                                    rtol=1e-9, atol=1e-8)
 
 
+@pytest.mark.parametrize("grid", [
+    # the default grid (3 split dims of 2 neighbours) has a path of its own in the kernel: these
+    # are the others, with K = 20 centres (not a multiple of native.CENTRE_BLOCK before padding)
+    {"split_dims": (0, 1), "neighbours_per_dim": 3},
+    {"split_dims": (0, 1, 2), "neighbours_per_dim": 1},
+    {"split_dims": (2,), "neighbours_per_dim": 2},
+])
+def test_goal_params_kernel_equals_the_jax_network_on_other_grids(grid):
+    base = irbfn.IRBFNConfig()
+    dims = grid["split_dims"]
+    pick = lambda values: tuple(values[d] for d in dims)  # noqa: E731
+    config = dataclasses.replace(
+        base, centres_per_region=20, neighbours_per_dim=grid["neighbours_per_dim"],
+        split_dims=dims, region_size=pick(base.region_size), region_low=pick(base.region_low),
+        region_high=pick(base.region_high), zeta=pick(base.zeta))
+    goals = _goal_rows(config, 500, seed=6)
+    with jax.enable_x64(True):
+        weights = irbfn.init_params(config, jax.random.key(0), weight_std=0.3,
+                                    dtype=jnp.float64)
+        weights = {**weights, "bias": jax.random.normal(jax.random.key(1), weights["bias"].shape,
+                                                        jnp.float64)}
+        want = predict_params(config, weights, jnp.asarray(goals))
+        got = native.goal_params(jnp.asarray(goals), native.net_tables(weights),
+                                 net_layout(config))
+        assert np.abs(np.asarray(want)).max() > 0.1  # a network that computes something
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-9)
+
+
 def test_goal_params_kernel_in_float32_rounds_no_worse_than_the_jax_form(model):
     config, params = model
     goals = _goal_rows(config, 2000, seed=5)

@@ -111,6 +111,32 @@ TRAJGEN_INLINE void NetPairGeneric(const Net& s, int64_t pair, int64_t r, T* phi
 // Centres per SIMD block of NetPair43's lane-wise sums (`native.CENTRE_BLOCK`).
 constexpr int64_t kNetLanes = 16;
 
+// kNetLanes values of T as one vector (GCC and Clang's vector extension), for SumLanes; Load
+// copies them from memory of any alignment.
+template <typename T>
+struct Lanes {
+  typedef T type __attribute__((vector_size(kNetLanes * sizeof(T))));
+};
+
+template <typename V, typename T>
+TRAJGEN_INLINE V Load(const T* from) {
+  V v;
+  std::memcpy(&v, from, sizeof(V));
+  return v;
+}
+
+// The sum of the kNetLanes lanes, by halves: lanes l and l + 8, then l + 4, l + 2 and l + 1.
+template <typename T>
+TRAJGEN_INLINE T SumLanes(typename Lanes<T>::type v) {
+  static_assert(kNetLanes == 16, "SumLanes adds up 16 lanes");
+  const auto h8 = __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7) +
+                  __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15);
+  const auto h4 = __builtin_shufflevector(h8, h8, 0, 1, 2, 3) +
+                  __builtin_shufflevector(h8, h8, 4, 5, 6, 7);
+  const auto h2 = __builtin_shufflevector(h4, h4, 0, 1) + __builtin_shufflevector(h4, h4, 2, 3);
+  return h2[0] + h2[1];
+}
+
 // One pair of the default architecture (4 inputs, 3 outputs): a single pass over the centres with
 // scalar accumulators, which the compiler vectorises as reductions.
 template <typename T>
@@ -127,9 +153,10 @@ TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
   const T *w0 = w, *w1 = w + K, *w2 = w + 2 * K;
   T* out = static_cast<T*>(s.out) + pair * 3;
   if (s.jac == nullptr && K % kNetLanes == 0) {
-    // Lane-wise sums, added up once at the end: the compiler's own reduction spills its vector
-    // accumulators and adds them up lane by lane, which cost as much as the loop (K = 100 + 12
-    // zero-weight padding centres, `native.net_tables`).
+    // Lane-wise sums, added up once at the end by halves (SumLanes). The compiler's own
+    // reduction spills its vector accumulators and adds them up lane by lane, and so did a loop
+    // over the lanes of arrays: either cost as much as the loop (K = 100 + 12 zero-weight
+    // padding centres, `native.net_tables`).
     T l0[kNetLanes] = {}, l1[kNetLanes] = {}, l2[kNetLanes] = {};
     for (int64_t k0 = 0; k0 < K; k0 += kNetLanes) {
 #pragma omp simd
@@ -143,16 +170,9 @@ TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
         l2[l] += phi * w2[k];
       }
     }
-    for (int width = kNetLanes / 2; width >= 1; width /= 2) {
-      for (int l = 0; l < width; ++l) {
-        l0[l] += l0[l + width];
-        l1[l] += l1[l + width];
-        l2[l] += l2[l + width];
-      }
-    }
-    out[0] = b[0] + l0[0];
-    out[1] = b[1] + l1[0];
-    out[2] = b[2] + l2[0];
+    out[0] = b[0] + SumLanes<T>(Load<typename Lanes<T>::type>(l0));
+    out[1] = b[1] + SumLanes<T>(Load<typename Lanes<T>::type>(l1));
+    out[2] = b[2] + SumLanes<T>(Load<typename Lanes<T>::type>(l2));
     return;
   }
   if (s.jac == nullptr) {
@@ -275,7 +295,12 @@ ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s, const ffi::NativeT
   const int64_t num_regions = s.num_regions;
   T* o = static_cast<T*>(s.out);
   T* jv = static_cast<T*>(s.jac);
-  std::vector<char> keep(pairs);
+  // Branch-free: whether a pair is kept is a coin toss per pair (about half are), and the
+  // mispredicted branches on it cost as much as the counting sort's work. The skipped pairs'
+  // zeros are written first, for every pair; the kept pairs' values overwrite them.
+  std::fill(o, o + pairs * outputs, T(0));
+  if (jv != nullptr) std::fill(jv, jv + pairs * outputs * inputs, T(0));
+  std::vector<uint8_t> keep(pairs);
   std::vector<int64_t> start(num_regions + 1, 0);
   for (size_t row = 0; row < rows; ++row) {
     T largest = T(0);
@@ -288,19 +313,18 @@ ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s, const ffi::NativeT
         return SizeError(("irbfn: region index " + std::to_string(r) + " outside [0, " +
                           std::to_string(num_regions) + ")").c_str());
       keep[i] = !(g[i] < floor);  // NaN gamma: evaluated (and NaN comes out)
-      if (keep[i]) {
-        ++start[r + 1];
-        continue;
-      }
-      std::fill(o + i * outputs, o + (i + 1) * outputs, T(0));
-      if (jv != nullptr) std::fill(jv + i * outputs * inputs, jv + (i + 1) * outputs * inputs, T(0));
+      start[r + 1] += keep[i];
     }
   }
   for (int64_t r = 0; r < num_regions; ++r) start[r + 1] += start[r];
   const int64_t kept = start[num_regions];
-  std::vector<int64_t> order(kept), next(start.begin(), start.end() - 1);
-  for (size_t i = 0; i < pairs; ++i)
-    if (keep[i]) order[next[s.regions[i]]++] = static_cast<int64_t>(i);
+  // A skipped pair is written to the slot after the last, which nothing reads.
+  std::vector<int64_t> order(kept + 1), next(start.begin(), start.end() - 1);
+  for (size_t i = 0; i < pairs; ++i) {
+    const int64_t r = s.regions[i];
+    order[keep[i] ? next[r] : kept] = static_cast<int64_t>(i);
+    next[r] += keep[i];
+  }
   Parallel(pool, kept, min_per_task, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
       NetRangeF32(s, order.data(), begin, end);
@@ -441,15 +465,19 @@ TRAJGEN_INLINE void SinCos(T th, const SinCosConstants<T>& k, T& sin_out, T& cos
   cos_out = ((quadrant + 1) & 2) ? -cv : cv;
 }
 
-// Trajectories are computed kLanes at a time, one per SIMD lane: every step of the quadrature and
-// of the running sums is then the same vector operation across the lanes.
+// Trajectories are computed L at a time, one per SIMD lane: every step of the quadrature and of
+// the running sums is then the same vector operation across the lanes. Without the Jacobian a
+// block fills 64 bytes per value (16 float or 8 double lanes: one AVX-512 register); with it,
+// 8 lanes, so that its 14 more running sums stay in registers.
 constexpr int kLanes = 8;
+template <typename T, bool kJac>
+constexpr int kSpiralLanes = kJac ? kLanes : int(64 / sizeof(T));
 constexpr int64_t kMinNodesPerTask = 32768;
 
 template <typename T, bool kJac>
 TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, int64_t t0,
                                 int lanes) {
-  constexpr int L = kLanes;
+  constexpr int L = kSpiralLanes<T, kJac>;
   const int64_t S = s.samples, m = s.per_gap, G = (S - 1) * m;
   const T* hn = static_cast<const T*>(s.heading_nodes);
   const T* wn = static_cast<const T*>(s.node_weights);
@@ -514,13 +542,12 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
 template <typename T>
 TRAJGEN_INLINE void SpiralRangeBody(const Spiral& s, const SinCosConstants<T>& kc, int64_t begin,
                                     int64_t end) {
-  for (int64_t t0 = begin; t0 < end; t0 += kLanes) {
-    const int lanes = static_cast<int>(std::min<int64_t>(kLanes, end - t0));
-    if (s.jac != nullptr) {
-      SpiralBlock<T, true>(s, kc, t0, lanes);
-    } else {
-      SpiralBlock<T, false>(s, kc, t0, lanes);
-    }
+  if (s.jac != nullptr) {
+    for (int64_t t0 = begin; t0 < end; t0 += kSpiralLanes<T, true>)
+      SpiralBlock<T, true>(s, kc, t0, int(std::min<int64_t>(kSpiralLanes<T, true>, end - t0)));
+  } else {
+    for (int64_t t0 = begin; t0 < end; t0 += kSpiralLanes<T, false>)
+      SpiralBlock<T, false>(s, kc, t0, int(std::min<int64_t>(kSpiralLanes<T, false>, end - t0)));
   }
 }
 
@@ -737,6 +764,10 @@ TRAJGEN_INLINE T ExpPoly(T x) {
   return acc * scale;
 }
 
+constexpr int64_t IntPow(int64_t base, int exponent) {
+  return exponent <= 0 ? 1 : base * IntPow(base, exponent - 1);
+}
+
 // The columns, grid and normalisation, from the attributes (checked by GoalParamsImpl).
 constexpr int64_t kMaxInputs = 16;
 
@@ -749,11 +780,11 @@ struct Grid {
 // Rows [begin, end): xn, the sigmoid arguments of every row's m cells (2 per cell, upper edge
 // then lower, split dims in order), and each split dim's first cell. bounds[j]: the cells' lower
 // bounds of split dim j and, after the last, the upper bound of the last cell (in T).
-template <typename T>
+template <typename T, int kJ, int kM>
 TRAJGEN_INLINE void GridArguments(const Grid& grid, const std::vector<std::vector<T>>& bounds,
                                   const T* goals, int64_t width, int64_t D, int64_t begin,
                                   int64_t end, int64_t edges, T* xn, T* args, int64_t* first) {
-  const int64_t J = static_cast<int64_t>(grid.split_dims.size());
+  const int64_t J = kJ ? kJ : static_cast<int64_t>(grid.split_dims.size());
   T mean[kMaxInputs], scale[kMaxInputs], low[kMaxInputs], size[kMaxInputs];
   T two_zeta[kMaxInputs], half_m[kMaxInputs], last_first[kMaxInputs];
   for (int64_t d = 0; d < D; ++d) {
@@ -783,7 +814,7 @@ TRAJGEN_INLINE void GridArguments(const Grid& grid, const std::vector<std::vecto
       const int64_t c0 = f == f ? static_cast<int64_t>(f) : 0;  // NaN input: cell 0, NaN out
       first[row * J + j] = c0;
       const T* edge = bounds[j].data() + c0;
-      for (int64_t i = 0; i < grid.neighbours[j]; ++i) {
+      for (int64_t i = 0; i < (kM ? kM : grid.neighbours[j]); ++i) {
         *a++ = two_zeta[j] * (edge[i + 1] - v);
         *a++ = two_zeta[j] * (v - edge[i]);
       }
@@ -847,7 +878,6 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
   }
   const auto table = static_cast<size_t>(num_regions * centres_per_region);
   const size_t rows = goals.element_count() / static_cast<size_t>(goal_width);
-  const size_t pairs = rows * static_cast<size_t>(per_row);
   if (goals.element_count() != rows * goal_width || centres.element_count() != table * inputs ||
       inv_widths.element_count() != table * inputs ||
       weights.element_count() != table * outputs ||
@@ -855,72 +885,90 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
       params->element_count() != rows * width)
     return SizeError("goal params: buffer sizes do not match the attributes");
   const int64_t n = static_cast<int64_t>(rows);
-  std::vector<T> xn(rows * inputs), args(rows * edges), gamma(pairs), pair_out(pairs * outputs);
-  std::vector<int64_t> first(rows * J);
-  std::vector<int32_t> regions(pairs);
   std::vector<std::vector<T>> bounds(J);  // from the index, as irbfn._cell_bounds, in double
   for (size_t j = 0; j < J; ++j)
     for (int64_t c = 0; c <= num_cells[j]; ++c)
       bounds[j].push_back(T(region_low[j] + static_cast<double>(c) * region_size[j]));
-  GridArguments<T>(grid, bounds, goals.typed_data(), goal_width, inputs, 0, n, edges, xn.data(),
-                   args.data(), first.data());
-  if constexpr (DT == ffi::F32) {
-    SigmoidF32(args.data(), n * edges);
-  } else {
-    SigmoidF64(args.data(), n * edges);
-  }
-  // The block's pairs, row-major with the last split dim fastest: pair p's region is the row's
-  // first region plus region_offset[p], and its factor for split dim j is the weight of cell
-  // cell_of[p * J + j] of that dim's m, at cell_at[j] + cell in the row's weights.
-  std::vector<int64_t> region_offset(per_row, 0), cell_of(per_row * J), cell_at(J, 0);
-  for (size_t j = 1; j < J; ++j) cell_at[j] = cell_at[j - 1] + neighbours[j - 1];
-  for (int64_t p = 0; p < per_row; ++p) {
-    int64_t rest = p;
-    for (size_t j = J; j-- > 0;) {
-      cell_of[p * J + j] = rest % neighbours[j];
-      rest /= neighbours[j];
-      region_offset[p] += cell_of[p * J + j] * strides[j];
+  // The rows' work, for split dims and neighbours known when compiled (kJ, kM: the default
+  // grid's 3 dims of 2, whose loops over dims, cells and pairs then unroll) or not (0, 0).
+  auto rows_of_shape = [&](auto split_dims_c, auto neighbours_c) -> ffi::Error {
+    constexpr int kJ = decltype(split_dims_c)::value, kM = decltype(neighbours_c)::value;
+    constexpr bool kShaped = kJ > 0 && kM > 0;
+    const int64_t P = kShaped ? IntPow(kM, kJ) : per_row, E = kShaped ? 2 * kJ * kM : edges;
+    const size_t Jc = kShaped ? size_t(kJ) : J;
+    std::vector<T> xn(rows * inputs), args(rows * E), gamma(rows * P), pair_out(rows * P * outputs);
+    std::vector<int64_t> first(rows * Jc);
+    std::vector<int32_t> regions(rows * P);
+    GridArguments<T, kJ, kM>(grid, bounds, goals.typed_data(), goal_width, inputs, 0, n, E,
+                             xn.data(), args.data(), first.data());
+    if constexpr (DT == ffi::F32) {
+      SigmoidF32(args.data(), n * E);
+    } else {
+      SigmoidF64(args.data(), n * E);
     }
-  }
-  // Each cell's weight (its two sigmoids' product, as _interval_weight), then gamma multiplied in
-  // the JAX form's order: 1 times the split dims' weights, first to last.
-  std::vector<T> cell_weight(edges / 2);
-  for (int64_t row = 0; row < n; ++row) {
-    const T* sig = args.data() + row * edges;
-    for (int64_t c = 0; c < edges / 2; ++c) cell_weight[c] = sig[2 * c] * sig[2 * c + 1];
-    int64_t base = 0;
-    for (size_t j = 0; j < J; ++j) base += first[row * J + j] * strides[j];
-    for (int64_t p = 0; p < per_row; ++p) {
-      T g = T(1);
-      for (size_t j = 0; j < J; ++j) g = g * cell_weight[cell_at[j] + cell_of[p * J + j]];
-      regions[row * per_row + p] = static_cast<int32_t>(base + region_offset[p]);
-      gamma[row * per_row + p] = g;
+    // The block's pairs, row-major with the last split dim fastest: pair p's region is the
+    // row's first region plus region_offset[p], and its factor for split dim j is the weight of
+    // cell cell_of(p, j) of that dim's m, at cell_at[j] + cell in the row's weights.
+    std::vector<int64_t> region_offset(P, 0), cell_table(P * Jc), cell_at(Jc, 0);
+    for (size_t j = 1; j < Jc; ++j) cell_at[j] = cell_at[j - 1] + neighbours[j - 1];
+    for (int64_t p = 0; p < P; ++p) {
+      int64_t rest = p;
+      for (size_t j = Jc; j-- > 0;) {
+        cell_table[p * Jc + j] = rest % neighbours[j];
+        rest /= neighbours[j];
+        region_offset[p] += cell_table[p * Jc + j] * strides[j];
+      }
     }
-  }
-  Net s{xn.data(), regions.data(), gamma.data(), centres.untyped_data(),
-        inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(), pair_out.data(),
-        nullptr, n, per_row, inputs, outputs, centres_per_region, num_regions};
-  // Shared with the pool only from about 2,000 rows on: on the 2-core machine of
-  // docs/benchmarks.md handing half of a 512-row batch (about 1,900 kept pairs) to the pool made
-  // the median call slower (0.20 ms against 0.17 ms alone), the thread's wake-up costing more
-  // than the half it computes.
-  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), skip_below, 4096);
-  if (error.failure()) return error;
-  const T* g = goals.typed_data();
-  T* out = params->typed_data();
-  T y[kMaxInputs];
-  for (int64_t row = 0; row < n; ++row) {
-    for (int64_t q = 0; q < outputs; ++q) {
-      T acc = T(0);
-      for (int64_t p = 0; p < per_row; ++p)
-        acc += gamma[row * per_row + p] * pair_out[(row * per_row + p) * outputs + q];
-      y[q] = acc * T(output_scale[q]) + T(output_mean[q]);
+    const auto cell_of = [&](int64_t p, size_t j) -> int64_t {
+      if constexpr (kShaped) return (p / IntPow(kM, kJ - 1 - int(j))) % kM;
+      return cell_table[p * Jc + j];
+    };
+    // Each cell's weight (its two sigmoids' product, as _interval_weight), then gamma multiplied
+    // in the JAX form's order: 1 times the split dims' weights, first to last.
+    std::vector<T> cell_weight(E / 2);
+    for (int64_t row = 0; row < n; ++row) {
+      const T* sig = args.data() + row * E;
+      for (int64_t c = 0; c < E / 2; ++c) cell_weight[c] = sig[2 * c] * sig[2 * c + 1];
+      int64_t base = 0;
+      for (size_t j = 0; j < Jc; ++j) base += first[row * Jc + j] * strides[j];
+      for (int64_t p = 0; p < P; ++p) {
+        T g = T(1);
+        for (size_t j = 0; j < Jc; ++j)
+          g = g * cell_weight[(kShaped ? int64_t(j) * kM : cell_at[j]) + cell_of(p, j)];
+        regions[row * P + p] = static_cast<int32_t>(base + region_offset[p]);
+        gamma[row * P + p] = g;
+      }
     }
-    for (int64_t q = 0; q < width; ++q)
-      out[row * width + q] = param_sources[q] >= 0 ? y[param_sources[q]]
-                                                   : g[row * goal_width - 1 - param_sources[q]];
-  }
-  return ffi::Error::Success();
+    Net s{xn.data(), regions.data(), gamma.data(), centres.untyped_data(),
+          inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
+          pair_out.data(), nullptr, n, P, inputs, outputs, centres_per_region, num_regions};
+    // Shared with the pool only from about 2,000 rows on: on the 2-core machine of
+    // docs/benchmarks.md handing half of a 512-row batch (about 1,900 kept pairs) to the pool
+    // made the median call slower (0.20 ms against 0.17 ms alone), the thread's wake-up costing
+    // more than the half it computes.
+    ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), skip_below, 4096);
+    if (error.failure()) return error;
+    const T* g = goals.typed_data();
+    T* out = params->typed_data();
+    T y[kMaxInputs];
+    for (int64_t row = 0; row < n; ++row) {
+      for (int64_t q = 0; q < outputs; ++q) {
+        T acc = T(0);
+        for (int64_t p = 0; p < P; ++p)
+          acc += gamma[row * P + p] * pair_out[(row * P + p) * outputs + q];
+        y[q] = acc * T(output_scale[q]) + T(output_mean[q]);
+      }
+      for (int64_t q = 0; q < width; ++q)
+        out[row * width + q] = param_sources[q] >= 0 ? y[param_sources[q]]
+                                                     : g[row * goal_width - 1 - param_sources[q]];
+    }
+    return ffi::Error::Success();
+  };
+  bool default_grid = J == 3;
+  for (size_t j = 0; j < J; ++j) default_grid = default_grid && neighbours[j] == 2;
+  if (default_grid)
+    return rows_of_shape(std::integral_constant<int, 3>{}, std::integral_constant<int, 2>{});
+  return rows_of_shape(std::integral_constant<int, 0>{}, std::integral_constant<int, 0>{});
 }
 
 }  // namespace

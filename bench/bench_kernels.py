@@ -46,10 +46,12 @@ from bench_solver import (  # noqa: E402
     source_revision,
 )
 
-SECTION = "## Native kernels: this checkout vs an earlier revision"
+# The section's heading, per --isa (each has its own section).
+SECTIONS = {"native": "## Native kernels: this checkout vs an earlier revision",
+            "x86-64-v3": "## Native kernels, AVX2 code: this checkout vs an earlier revision"}
 KERNELS = "service/trajgen/native/kernels.cc"
 ISAS = ("native", "x86-64-v3")
-FULL = {"pairs": 4, "blocks": 8, "calls": {"params": 200, "states": 100, "jacobians": 20}}
+FULL = {"pairs": 6, "blocks": 8, "calls": {"params": 200, "states": 100, "jacobians": 20}}
 QUICK = {"pairs": 1, "blocks": 2, "calls": {"params": 20, "states": 10, "jacobians": 3}}
 
 CHILD = r"""
@@ -195,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     isa = ("the instruction set the CPU offers (target clones chosen at load)"
            if args.isa == "native" else "x86-64-v3 (AVX2): both builds without their AVX-512 clones")
-    section = f"""{SECTION}
+    section = f"""{SECTIONS[args.isa]}
 
 The planner's calls on set P with the native kernels built from this checkout's
 `{KERNELS}` against the same file at {base_rev}; everything else (the package, the

@@ -35,11 +35,8 @@ def _ffi_include_dir() -> str:
 # -fno-math-errno and -fno-trapping-math let the loops with selects and conversions vectorise
 # (nothing reads errno or the floating-point exception flags); no -ffast-math: the rounding
 # tricks and NaN checks need IEEE arithmetic.
-# -Wno-psabi: GCC notes that a vector argument's ABI depends on the instruction set, which only
-# matters across calls between objects, not for kernels.cc's inlined helpers.
 # One expression, which bench/bench_kernels.py reads to build other revisions' kernels alike.
-_FLAGS = (["-O3", "-std=c++17", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math",
-           "-Wno-psabi"]
+_FLAGS = (["-O3", "-std=c++17", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math"]
           + (["-mtune=generic"] if platform.machine() in ("x86_64", "AMD64") else []))
 
 

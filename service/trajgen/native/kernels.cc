@@ -111,30 +111,34 @@ TRAJGEN_INLINE void NetPairGeneric(const Net& s, int64_t pair, int64_t r, T* phi
 // Centres per SIMD block of NetPair43's lane-wise sums (`native.CENTRE_BLOCK`).
 constexpr int64_t kNetLanes = 16;
 
-// kNetLanes values of T as one vector (GCC and Clang's vector extension), for SumLanes; Load
-// copies them from memory of any alignment.
-template <typename T>
-struct Lanes {
-  typedef T type __attribute__((vector_size(kNetLanes * sizeof(T))));
-};
+#if defined(__has_builtin)
+#if __has_builtin(__builtin_shufflevector)  // GCC 12 and later, Clang
+#define TRAJGEN_HAS_SHUFFLEVECTOR 1
+#endif
+#endif
 
-template <typename V, typename T>
-TRAJGEN_INLINE V Load(const T* from) {
-  V v;
-  std::memcpy(&v, from, sizeof(V));
-  return v;
-}
-
-// The sum of the kNetLanes lanes, by halves: lanes l and l + 8, then l + 4, l + 2 and l + 1.
+// The sum of kNetLanes lanes by halves: lanes l and l + 8, then l + 4, l + 2 and l + 1, in
+// vector registers where the compiler has __builtin_shufflevector (the same order without it).
 template <typename T>
-TRAJGEN_INLINE T SumLanes(typename Lanes<T>::type v) {
+TRAJGEN_INLINE T SumLanes(const T* lanes) {
   static_assert(kNetLanes == 16, "SumLanes adds up 16 lanes");
+#ifdef TRAJGEN_HAS_SHUFFLEVECTOR
+  typedef T V __attribute__((vector_size(kNetLanes * sizeof(T))));
+  V v;
+  std::memcpy(&v, lanes, sizeof(V));
   const auto h8 = __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7) +
                   __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15);
   const auto h4 = __builtin_shufflevector(h8, h8, 0, 1, 2, 3) +
                   __builtin_shufflevector(h8, h8, 4, 5, 6, 7);
   const auto h2 = __builtin_shufflevector(h4, h4, 0, 1) + __builtin_shufflevector(h4, h4, 2, 3);
   return h2[0] + h2[1];
+#else
+  T h[kNetLanes];
+  std::memcpy(h, lanes, sizeof(h));
+  for (int width = kNetLanes / 2; width >= 1; width /= 2)
+    for (int l = 0; l < width; ++l) h[l] += h[l + width];
+  return h[0];
+#endif
 }
 
 // One pair of the default architecture (4 inputs, 3 outputs): a single pass over the centres with
@@ -170,9 +174,9 @@ TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
         l2[l] += phi * w2[k];
       }
     }
-    out[0] = b[0] + SumLanes<T>(Load<typename Lanes<T>::type>(l0));
-    out[1] = b[1] + SumLanes<T>(Load<typename Lanes<T>::type>(l1));
-    out[2] = b[2] + SumLanes<T>(Load<typename Lanes<T>::type>(l2));
+    out[0] = b[0] + SumLanes<T>(l0);
+    out[1] = b[1] + SumLanes<T>(l1);
+    out[2] = b[2] + SumLanes<T>(l2);
     return;
   }
   if (s.jac == nullptr) {

@@ -543,15 +543,22 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
   }
 }
 
+// Trajectories [begin, end) in blocks of L (the last block may be shorter).
+template <typename T, bool kJac>
+TRAJGEN_INLINE void SpiralBlocks(const Spiral& s, const SinCosConstants<T>& kc, int64_t begin,
+                                 int64_t end) {
+  constexpr int L = kSpiralLanes<T, kJac>;
+  for (int64_t t0 = begin; t0 < end; t0 += L)
+    SpiralBlock<T, kJac>(s, kc, t0, static_cast<int>(std::min<int64_t>(L, end - t0)));
+}
+
 template <typename T>
 TRAJGEN_INLINE void SpiralRangeBody(const Spiral& s, const SinCosConstants<T>& kc, int64_t begin,
                                     int64_t end) {
   if (s.jac != nullptr) {
-    for (int64_t t0 = begin; t0 < end; t0 += kSpiralLanes<T, true>)
-      SpiralBlock<T, true>(s, kc, t0, int(std::min<int64_t>(kSpiralLanes<T, true>, end - t0)));
+    SpiralBlocks<T, true>(s, kc, begin, end);
   } else {
-    for (int64_t t0 = begin; t0 < end; t0 += kSpiralLanes<T, false>)
-      SpiralBlock<T, false>(s, kc, t0, int(std::min<int64_t>(kSpiralLanes<T, false>, end - t0)));
+    SpiralBlocks<T, false>(s, kc, begin, end);
   }
 }
 

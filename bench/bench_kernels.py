@@ -1,8 +1,9 @@
 """Benchmark: the native kernels of this checkout against those of an earlier revision.
 
-This is a benchmark, not a test. It builds `service/trajgen/native/kernels.cc` twice into a
-scratch folder, as it stands and as `--against REV` had it (`git show`), with setup.py's compiler
-flags, puts each library beside its own copy of the `trajgen` package there, and times
+This is a benchmark, not a test. It copies the `trajgen` package twice into a scratch folder, as
+it stands and as `--against REV` had it (`git archive`: the kernels with their bindings and the
+planner that calls them), builds each copy's `service/trajgen/native/kernels.cc` beside it with
+setup.py's compiler flags, and times
 `Planner.run_bucket` on set P (500 noisy goals, the 512 bucket; params only, params + 100 states,
 and with Jacobians) in child processes that take turns, PAIRS pairs in alternating order, so both
 builds see the same machine. Each child runs the three calls round-robin in blocks; a build's
@@ -95,15 +96,21 @@ def setup_flags() -> list[str]:
     raise SystemExit("setup.py has no _FLAGS assignment")
 
 
-def kernel_source(revision: str | None) -> str:
-    """kernels.cc as it stands (None) or at a git revision."""
+def copy_package(revision: str | None, into: Path) -> Path:
+    """The trajgen package as it stands (None) or at a git revision, copied to `into`/trajgen
+    without built libraries; returns the copy."""
+    package = into / "trajgen"
     if revision is None:
-        return (ROOT / KERNELS).read_text()
-    try:
-        return subprocess.run(["git", "show", f"{revision}:{KERNELS}"], cwd=ROOT, check=True,
-                              capture_output=True, text=True).stdout
-    except subprocess.CalledProcessError as exc:
-        raise SystemExit(f"git show {revision}:{KERNELS} failed: {exc.stderr.strip()}") from exc
+        shutil.copytree(ROOT / "service" / "trajgen", package,
+                        ignore=shutil.ignore_patterns("__pycache__", "_kernels*"))
+        return package
+    archive = subprocess.run(["git", "archive", revision, "service/trajgen"], cwd=ROOT,
+                             capture_output=True)
+    if archive.returncode != 0:
+        raise SystemExit(f"git archive {revision} failed: {archive.stderr.decode().strip()}")
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    (into / "service" / "trajgen").rename(package)
+    return package
 
 
 def without_avx512(source: str) -> str:
@@ -114,13 +121,12 @@ def without_avx512(source: str) -> str:
     return source.replace(clones, "")
 
 
-def build_package(source: str, into: Path) -> Path:
-    """A copy of the trajgen package under `into` with kernels built from `source`; returns the
-    library's path."""
-    package = into / "trajgen"
-    shutil.copytree(ROOT / "service" / "trajgen", package,
-                    ignore=shutil.ignore_patterns("__pycache__", "_kernels*"))
-    (into / "kernels.cc").write_text(source)
+def build_package(revision: str | None, into: Path, isa: str) -> Path:
+    """The trajgen package at `revision` (None: as it stands) under `into`, with its kernels
+    built (for isa x86-64-v3 without their AVX-512 clones); returns the library's path."""
+    package = copy_package(revision, into)
+    source = (package / "native" / "kernels.cc").read_text()
+    (into / "kernels.cc").write_text(without_avx512(source) if isa == "x86-64-v3" else source)
     spec = importlib.util.find_spec("jaxlib")
     include = Path(spec.origin).parent / "include"
     library = package / "native" / f"_kernels{importlib.machinery.EXTENSION_SUFFIXES[0]}"
@@ -158,15 +164,14 @@ def main(argv: list[str] | None = None) -> int:
     revision = source_revision()
     load = os.getloadavg()[0]
     t_start = time.perf_counter()
-    builds = {"base": kernel_source(args.against), "now": kernel_source(None)}
-    if args.isa == "x86-64-v3":
-        builds = {name: without_avx512(source) for name, source in builds.items()}
+    builds = {"base": args.against, "now": None}
     runs: dict[str, list[dict]] = {name: [] for name in builds}
     with tempfile.TemporaryDirectory(prefix="trajgen-kernels-") as scratch:
         libraries = {}
-        for name, source in builds.items():
+        for name, rev in builds.items():
             print(f"building the {name} kernels ...", flush=True)
-            libraries[name] = build_package(source, Path(scratch) / name)
+            (Path(scratch) / name).mkdir()
+            libraries[name] = build_package(rev, Path(scratch) / name, args.isa)
         for pair in range(reps["pairs"]):
             for name in (("base", "now") if pair % 2 == 0 else ("now", "base")):
                 print(f"pair {pair + 1}/{reps['pairs']}: {name} ...", flush=True)
@@ -199,10 +204,10 @@ def main(argv: list[str] | None = None) -> int:
            if args.isa == "native" else "x86-64-v3 (AVX2): both builds without their AVX-512 clones")
     section = f"""{SECTIONS[args.isa]}
 
-The planner's calls on set P with the native kernels built from this checkout's
-`{KERNELS}` against the same file at {base_rev}; everything else (the package, the
-model, JAX) is the same in both. Written by `bench/bench_kernels.py` (its docstring gives the
-method).
+The planner's calls on set P with the `trajgen` package of this checkout against the package
+at {base_rev}, each with its native kernels (`{KERNELS}`) built by the same flags;
+the model and JAX are the same in both. Written by `bench/bench_kernels.py` (its docstring
+gives the method).
 
 - Command: `{command_line()}`
 - Date: {date}; the whole run took {elapsed:.0f} s

@@ -289,15 +289,16 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
             # each factor by forward mode with its primal, cheaper than differentiating the
             # composition as one function (its tangents carry the network and the sampling).
             params, jacobian_params = jax.vmap(value_and_jacobian(params_of))(goals)
-            if uses_native(weights):  # states and d states / d params from one kernel call
-                states, by_params = native.sample_states_and_jacobian(params, num_states)
+            if uses_native(weights):  # the states and d states / d goal from one kernel call
+                states, by_goal = native.sample_states_and_jacobian(params, num_states,
+                                                                    chain=jacobian_params)
             else:  # (the states' primal is the same computation as in the jvp: XLA shares it)
                 _, by_params = jax.vmap(value_and_jacobian(
                     lambda p: states_of(p, num_states)[:, 1:5]))(params)
                 states = states_of(params, num_states)
-            by_params = by_params[:, : variant.num_samples]
+                by_goal = chain_jacobians(by_params, jacobian_params)
             out["jacobian_params"] = jacobian_params
-            out["jacobian_states"] = chain_jacobians(by_params, jacobian_params)
+            out["jacobian_states"] = by_goal[:, : variant.num_samples]
         else:
             params = jax.vmap(functools.partial(params_of, differentiable=False))(goals)
             if uses_native(weights):

@@ -56,10 +56,12 @@ _TARGETS = {
     ("spiral", False, np.dtype(np.float64)): "TrajgenSpiralF64",
     ("spiral", True, np.dtype(np.float32)): "TrajgenSpiralJacF32",
     ("spiral", True, np.dtype(np.float64)): "TrajgenSpiralJacF64",
+    ("spiral_chained", True, np.dtype(np.float32)): "TrajgenSpiralChainedF32",
+    ("spiral_chained", True, np.dtype(np.float64)): "TrajgenSpiralChainedF64",
     ("plan_checks", False, np.dtype(np.float32)): "TrajgenPlanChecksF32",
     ("plan_checks", False, np.dtype(np.float64)): "TrajgenPlanChecksF64",
 }
-_ABI = 4  # kernels.cc's trajgen_native_abi()
+_ABI = 5  # kernels.cc's trajgen_native_abi()
 
 
 def library_path() -> Path | None:
@@ -294,15 +296,16 @@ def _trig_attrs(dtype: Any) -> dict[str, np.ndarray]:
             "cos_series": np.asarray(cos_series, np.float64)}
 
 
-def _states(jacobian: bool, params: Array, num_samples: int):
+def _states(jacobian: bool, params: Array, num_samples: int, chain: Array | None = None):
     if num_samples < 2:
         raise ValueError(f"num_samples must be at least 2, got {num_samples}")
     lead, dtype = params.shape[:-1], params.dtype
-    target = _target("spiral", jacobian, dtype)
+    target = _target("spiral" if chain is None else "spiral_chained", jacobian, dtype)
     *tables, per_gap = _sampling_tables(num_samples)
     results = [jax.ShapeDtypeStruct((*lead, num_samples, 5), dtype),
                jax.ShapeDtypeStruct((*lead, num_samples, 4, 5), dtype)][: 2 if jacobian else 1]
-    return _call(target, results, params,
+    chained = () if chain is None else (chain.astype(dtype),)
+    return _call(target, results, params, *chained,
                  *(jnp.asarray(t, dtype) for t in tables),
                  samples=np.int64(num_samples), per_gap=np.int64(per_gap), **_trig_attrs(dtype))
 
@@ -330,15 +333,25 @@ def _sample_states_jvp(num_samples: int, primals, tangents):
     return states, jnp.concatenate([d_s[..., None], d_rest], axis=-1)
 
 
-def sample_states_and_jacobian(params: Array, num_samples: int) -> tuple[Array, Array]:
-    """The states and d (x, y, theta, kappa) / d params from one kernel call.
+def sample_states_and_jacobian(params: Array, num_samples: int, chain: Array | None = None
+                               ) -> tuple[Array, Array]:
+    """The states and d (x, y, theta, kappa) / d params from one kernel call (values only).
+
+    With `chain`, d params / d z of some z (the planner's: the goal), the jacobian returned is
+    d (x, y, theta, kappa) / d z = d states / d params . chain, computed in the kernel as it
+    writes (the product `planner.chain_jacobians` computes in JAX), without the intermediate.
 
     Args:
       params: `(..., 5)`; num_samples: static int >= 2.
+      chain: None, or `(..., 5, 5)` with params' leading shape (else ValueError).
     Returns:
-      states `(..., S, 5)` and jacobian `(..., S, 4, 5)` (columns k0, k1, k2, k3, arc_length).
+      states `(..., S, 5)` and jacobian `(..., S, 4, 5)`: columns k0, k1, k2, k3, arc_length,
+      or with chain the columns of z.
     """
-    return _states(True, params, num_samples)
+    if chain is not None and chain.shape != (*params.shape[:-1], 5, 5):
+        raise ValueError(f"chain must have shape {(*params.shape[:-1], 5, 5)} for params of "
+                         f"shape {params.shape}, got {chain.shape}")
+    return _states(True, params, num_samples, chain)
 
 
 # ---------------------------------------------------------------------------------------------

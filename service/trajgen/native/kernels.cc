@@ -428,6 +428,7 @@ struct Spiral {
   const void* heading_samples;  // (4, S)
   const void* curvature_samples;  // (4, S)
   const void* u_samples;        // (S,)
+  const void* chain;            // (n, 5, 5) or null: see SpiralBlock
   void* states;                 // (n, S, 5)
   void* jac;                    // (n, S, 4, 5) or null
   int64_t trajectories, samples, per_gap;
@@ -478,10 +479,20 @@ template <typename T, bool kJac>
 constexpr int kSpiralLanes = kJac ? kLanes : int(64 / sizeof(T));
 constexpr int64_t kMinNodesPerTask = 32768;
 
-template <typename T, bool kJac>
+// The values of one sample row per trajectory: the state (s, x, y, theta, kappa), and with the
+// Jacobian its 20 derivatives after it.
+template <bool kJac>
+constexpr int kRowValues = kJac ? 25 : 5;
+
+// One block of L trajectories from t0 (`lanes` of them real). Each sample's values are computed
+// for all lanes at once and kept lane by lane in `rows` (S, kRowValues, L); StoreRows then writes
+// them trajectory by trajectory. (Written lane by lane as they were computed, the 25 values of a
+// sample cost as much as the quadrature: stores of single lanes, and loads of registers spilled
+// just before.) kChain: the Jacobian is multiplied by s.chain (and kJac).
+template <typename T, bool kJac, bool kChain>
 TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, int64_t t0,
-                                int lanes) {
-  constexpr int L = kSpiralLanes<T, kJac>;
+                                T* rows) {
+  constexpr int L = kSpiralLanes<T, kJac>, W = kRowValues<kJac>;
   const int64_t S = s.samples, m = s.per_gap, G = (S - 1) * m;
   const T* hn = static_cast<const T*>(s.heading_nodes);
   const T* wn = static_cast<const T*>(s.node_weights);
@@ -489,10 +500,20 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
   const T* cs = static_cast<const T*>(s.curvature_samples);
   const T* us = static_cast<const T*>(s.u_samples);
   const T* params = static_cast<const T*>(s.params);
+  const int64_t last = s.trajectories - 1;  // lanes past it repeat it (and are never stored)
   T k0[L], k1[L], k2[L], k3[L], sf[L];
-  for (int l = 0; l < L; ++l) {  // unused lanes repeat the last trajectory (never written)
-    const T* p = params + (t0 + (l < lanes ? l : lanes - 1)) * 5;
+  for (int l = 0; l < L; ++l) {
+    const T* p = params + std::min<int64_t>(t0 + l, last) * 5;
     k0[l] = p[0]; k1[l] = p[1]; k2[l] = p[2]; k3[l] = p[3]; sf[l] = p[4];
+  }
+  // With kChain, d (x, y, theta, kappa) / d params is multiplied by the trajectory's chain
+  // (n, 5, 5), d params / d something (the goal): chain[j * 5 + k][l].
+  T chain[kChain ? 25 : 1][L];
+  if constexpr (kChain) {
+    for (int l = 0; l < L; ++l) {
+      const T* c = static_cast<const T*>(s.chain) + std::min<int64_t>(t0 + l, last) * 25;
+      for (int q = 0; q < 25; ++q) chain[q][l] = c[q];
+    }
   }
   T x[L] = {}, y[L] = {};
   // For the Jacobian: d x / d k_c = -sf^2 sum w H_c sin, d y / d k_c = sf^2 sum w H_c cos,
@@ -520,42 +541,131 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
     }
     const T a0 = hs[i], a1 = hs[S + i], a2 = hs[2 * S + i], a3 = hs[3 * S + i];
     const T b0 = cs[i], b1 = cs[S + i], b2 = cs[2 * S + i], b3 = cs[3 * S + i];
-    for (int l = 0; l < lanes; ++l) {
+    T* row = rows + i * W * L;  // row[q * L + l]
+#pragma omp simd
+    for (int l = 0; l < L; ++l) {
       const T h = k0[l] * a0 + k1[l] * a1 + k2[l] * a2 + k3[l] * a3;
-      T* row = static_cast<T*>(s.states) + ((t0 + l) * S + i) * 5;
-      row[0] = sf[l] * us[i];
-      row[1] = x[l];
-      row[2] = y[l];
-      row[3] = sf[l] * h;
-      row[4] = k0[l] * b0 + k1[l] * b1 + k2[l] * b2 + k3[l] * b3;
+      row[l] = sf[l] * us[i];
+      row[L + l] = x[l];
+      row[2 * L + l] = y[l];
+      row[3 * L + l] = sf[l] * h;
+      row[4 * L + l] = k0[l] * b0 + k1[l] * b1 + k2[l] * b2 + k3[l] * b3;
       if constexpr (kJac) {
+        // d (x, y, theta, kappa) / d (k0, k1, k2, k3, sf), row-major, at row[5 * L ...]
         const T sf2 = sf[l] * sf[l];
-        T* jr = static_cast<T*>(s.jac) + ((t0 + l) * S + i) * 20;
-        jr[0] = -sf2 * xs0[l]; jr[1] = -sf2 * xs1[l]; jr[2] = -sf2 * xs2[l];
-        jr[3] = -sf2 * xs3[l]; jr[4] = xsf[l];
-        jr[5] = sf2 * yc0[l]; jr[6] = sf2 * yc1[l]; jr[7] = sf2 * yc2[l];
-        jr[8] = sf2 * yc3[l]; jr[9] = ysf[l];
-        jr[10] = sf[l] * a0; jr[11] = sf[l] * a1; jr[12] = sf[l] * a2; jr[13] = sf[l] * a3;
-        jr[14] = h;
-        jr[15] = b0; jr[16] = b1; jr[17] = b2; jr[18] = b3; jr[19] = T(0);
+        T* d = row + 5 * L + l;
+        d[0] = -sf2 * xs0[l]; d[L] = -sf2 * xs1[l]; d[2 * L] = -sf2 * xs2[l];
+        d[3 * L] = -sf2 * xs3[l]; d[4 * L] = xsf[l];
+        d[5 * L] = sf2 * yc0[l]; d[6 * L] = sf2 * yc1[l]; d[7 * L] = sf2 * yc2[l];
+        d[8 * L] = sf2 * yc3[l]; d[9 * L] = ysf[l];
+        d[10 * L] = sf[l] * a0; d[11 * L] = sf[l] * a1; d[12 * L] = sf[l] * a2;
+        d[13 * L] = sf[l] * a3; d[14 * L] = h;
+        d[15 * L] = b0; d[16 * L] = b1; d[17 * L] = b2; d[18 * L] = b3; d[19 * L] = T(0);
+      }
+    }
+    if constexpr (kChain) {  // d times the chain, in place, in the order of chain_jacobians
+      T* d = row + 5 * L;
+      for (int r = 0; r < 4; ++r) {
+        T out[5][L];
+        for (int k = 0; k < 5; ++k) {
+#pragma omp simd
+          for (int l = 0; l < L; ++l) {
+            T acc = d[(r * 5) * L + l] * chain[k][l];
+            for (int j = 1; j < 5; ++j) acc += d[(r * 5 + j) * L + l] * chain[j * 5 + k][l];
+            out[k][l] = acc;
+          }
+        }
+        for (int k = 0; k < 5; ++k)
+#pragma omp simd
+          for (int l = 0; l < L; ++l) d[(r * 5 + k) * L + l] = out[k][l];
       }
     }
   }
 }
 
-// Trajectories [begin, end) in blocks of L (the last block may be shorter).
+// Values [q0, q0 + count) of N lanes in `row` (row[q * L + l]) to dst[n][0 .. count): by N x N
+// transposes of 16-byte vectors where the compiler has __builtin_shufflevector (4 float or 2
+// double lanes; SSE2 has the shuffles, so every clone does), the rest one by one.
+template <typename T, int L>
+TRAJGEN_INLINE void StoreLanes(const T* row, int q0, int count, T* const* dst) {
+  constexpr int N = int(16 / sizeof(T));
+  int q = 0;
+#ifdef TRAJGEN_HAS_SHUFFLEVECTOR
+  typedef T V __attribute__((vector_size(16)));
+  for (; q + N <= count; q += N) {
+    V c[N];
+    for (int n = 0; n < N; ++n) std::memcpy(&c[n], row + (q0 + q + n) * L, sizeof(V));
+    V r[N];
+    if constexpr (N == 4) {
+      const V t0 = __builtin_shufflevector(c[0], c[1], 0, 4, 1, 5);
+      const V t1 = __builtin_shufflevector(c[0], c[1], 2, 6, 3, 7);
+      const V t2 = __builtin_shufflevector(c[2], c[3], 0, 4, 1, 5);
+      const V t3 = __builtin_shufflevector(c[2], c[3], 2, 6, 3, 7);
+      r[0] = __builtin_shufflevector(t0, t2, 0, 1, 4, 5);
+      r[1] = __builtin_shufflevector(t0, t2, 2, 3, 6, 7);
+      r[2] = __builtin_shufflevector(t1, t3, 0, 1, 4, 5);
+      r[3] = __builtin_shufflevector(t1, t3, 2, 3, 6, 7);
+    } else {
+      static_assert(N == 2, "16-byte vectors of float or double");
+      r[0] = __builtin_shufflevector(c[0], c[1], 0, 2);
+      r[1] = __builtin_shufflevector(c[0], c[1], 1, 3);
+    }
+    for (int n = 0; n < N; ++n) std::memcpy(dst[n] + q, &r[n], sizeof(V));
+  }
+#endif
+  for (; q < count; ++q)
+    for (int n = 0; n < N; ++n) dst[n][q] = row[(q0 + q) * L + n];
+}
+
+// Writes the block's rows (S, kRowValues, L) to the outputs of its first `lanes` trajectories.
 template <typename T, bool kJac>
+TRAJGEN_INLINE void StoreRows(const Spiral& s, int64_t t0, int lanes, const T* rows) {
+  constexpr int L = kSpiralLanes<T, kJac>, W = kRowValues<kJac>, N = int(16 / sizeof(T));
+  static_assert(L % N == 0, "whole vectors of lanes");
+  const int64_t S = s.samples;
+  T* states = static_cast<T*>(s.states) + t0 * S * 5;
+  T* jac = kJac ? static_cast<T*>(s.jac) + t0 * S * 20 : nullptr;
+  int l0 = 0;
+  for (; l0 + N <= lanes; l0 += N) {
+    for (int64_t i = 0; i < S; ++i) {
+      const T* row = rows + i * W * L + l0;
+      T* dst[N];
+      for (int n = 0; n < N; ++n) dst[n] = states + ((l0 + n) * S + i) * 5;
+      StoreLanes<T, L>(row, 0, 5, dst);
+      if constexpr (kJac) {
+        for (int n = 0; n < N; ++n) dst[n] = jac + ((l0 + n) * S + i) * 20;
+        StoreLanes<T, L>(row, 5, 20, dst);
+      }
+    }
+  }
+  for (int l = l0; l < lanes; ++l) {  // the last block's last few
+    for (int64_t i = 0; i < S; ++i) {
+      const T* row = rows + i * W * L + l;
+      for (int q = 0; q < 5; ++q) states[(l * S + i) * 5 + q] = row[q * L];
+      if constexpr (kJac)
+        for (int q = 0; q < 20; ++q) jac[(l * S + i) * 20 + q] = row[(5 + q) * L];
+    }
+  }
+}
+
+// Trajectories [begin, end) in blocks of L (the last block may be shorter).
+template <typename T, bool kJac, bool kChain = false>
 TRAJGEN_INLINE void SpiralBlocks(const Spiral& s, const SinCosConstants<T>& kc, int64_t begin,
                                  int64_t end) {
   constexpr int L = kSpiralLanes<T, kJac>;
-  for (int64_t t0 = begin; t0 < end; t0 += L)
-    SpiralBlock<T, kJac>(s, kc, t0, static_cast<int>(std::min<int64_t>(L, end - t0)));
+  std::vector<T> rows(static_cast<size_t>(s.samples) * kRowValues<kJac> * L);
+  for (int64_t t0 = begin; t0 < end; t0 += L) {
+    SpiralBlock<T, kJac, kChain>(s, kc, t0, rows.data());
+    StoreRows<T, kJac>(s, t0, static_cast<int>(std::min<int64_t>(L, end - t0)), rows.data());
+  }
 }
 
 template <typename T>
 TRAJGEN_INLINE void SpiralRangeBody(const Spiral& s, const SinCosConstants<T>& kc, int64_t begin,
                                     int64_t end) {
-  if (s.jac != nullptr) {
+  if (s.chain != nullptr) {
+    SpiralBlocks<T, true, true>(s, kc, begin, end);
+  } else if (s.jac != nullptr) {
     SpiralBlocks<T, true>(s, kc, begin, end);
   } else {
     SpiralBlocks<T, false>(s, kc, begin, end);
@@ -577,7 +687,8 @@ ffi::Error SpiralImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<
                       ffi::Buffer<DT> curvature_samples, ffi::Buffer<DT> u_samples,
                       int64_t samples, int64_t per_gap, ffi::Span<const double> half_pi,
                       ffi::Span<const double> sin_series, ffi::Span<const double> cos_series,
-                      ffi::ResultBuffer<DT> states, ffi::ResultBuffer<DT>* jac) {
+                      ffi::ResultBuffer<DT> states, ffi::ResultBuffer<DT>* jac,
+                      const ffi::Buffer<DT>* chain = nullptr) {
   if (samples < 2 || per_gap < 1) return SizeError("spiral: samples >= 2 and per_gap >= 1");
   using T = ffi::NativeType<DT>;
   if (half_pi.size() != 3 || sin_series.size() != SeriesTerms<T>::kSin ||
@@ -589,13 +700,15 @@ ffi::Error SpiralImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<
       node_weights.element_count() != G || heading_samples.element_count() != 4 * S ||
       curvature_samples.element_count() != 4 * S || u_samples.element_count() != S ||
       states->element_count() != n * S * 5 ||
-      (jac != nullptr && (*jac)->element_count() != n * S * 20))
+      (jac != nullptr && (*jac)->element_count() != n * S * 20) ||
+      (chain != nullptr && (jac == nullptr || chain->element_count() != n * 25)))
     return SizeError("spiral: buffer sizes do not match the attributes");
   const SinCosConstants<T> kc(half_pi, sin_series, cos_series);
   Spiral s{params.untyped_data(), heading_nodes.untyped_data(), node_weights.untyped_data(),
            heading_samples.untyped_data(), curvature_samples.untyped_data(),
-           u_samples.untyped_data(), states->untyped_data(),
-           jac != nullptr ? (*jac)->untyped_data() : nullptr, static_cast<int64_t>(n),
+           u_samples.untyped_data(), chain != nullptr ? chain->untyped_data() : nullptr,
+           states->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
+           static_cast<int64_t>(n),
            samples, per_gap};
   // Shared with the pool from kMinNodesPerTask quadrature nodes a task: below that the thread's
   // wake-up cost more than its half (docs/benchmarks.md's machine: 512 trajectories of 2 samples,
@@ -632,6 +745,19 @@ ffi::Error SpiralJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buf
                           ffi::ResultBuffer<DT> jac) {
   return SpiralImpl<DT>(pool, params, hn, wn, hs, cs, us, samples, per_gap, half_pi, sin_series,
                         cos_series, states, &jac);
+}
+
+// The states and d states / d params times chain (n, 5, 5): d states / d what chain is the
+// derivative of (the planner's d params / d goal), without the (n, S, 4, 5) intermediate.
+template <ffi::DataType DT>
+ffi::Error SpiralChained(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<DT> chain,
+                         ffi::Buffer<DT> hn, ffi::Buffer<DT> wn, ffi::Buffer<DT> hs,
+                         ffi::Buffer<DT> cs, ffi::Buffer<DT> us, int64_t samples, int64_t per_gap,
+                         ffi::Span<const double> half_pi, ffi::Span<const double> sin_series,
+                         ffi::Span<const double> cos_series, ffi::ResultBuffer<DT> states,
+                         ffi::ResultBuffer<DT> jac) {
+  return SpiralImpl<DT>(pool, params, hn, wn, hs, cs, us, samples, per_gap, half_pi, sin_series,
+                        cos_series, states, &jac, &chain);
 }
 
 
@@ -1041,6 +1167,20 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralJacF32, SpiralJacobian<ffi::F32>,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralJacF64, SpiralJacobian<ffi::F64>,
                               TRAJGEN_SPIRAL_BINDING(ffi::F64).Ret<ffi::Buffer<ffi::F64>>());
 
+#define TRAJGEN_SPIRAL_CHAINED_BINDING(DT)            \
+  ffi::Ffi::Bind()                                    \
+      .Ctx<ffi::ThreadPool>()                         \
+      .Arg<ffi::Buffer<DT>>() /* params (n, 5) */     \
+      .Arg<ffi::Buffer<DT>>() /* chain (n, 5, 5) */   \
+      TRAJGEN_SPIRAL_TABLES(DT)                       \
+      .Ret<ffi::Buffer<DT>>() /* states (n, S, 5) */  \
+      .Ret<ffi::Buffer<DT>>() /* jac (n, S, 4, 5) */
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralChainedF32, SpiralChained<ffi::F32>,
+                              TRAJGEN_SPIRAL_CHAINED_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenSpiralChainedF64, SpiralChained<ffi::F64>,
+                              TRAJGEN_SPIRAL_CHAINED_BINDING(ffi::F64));
+
 #define TRAJGEN_GOAL_PARAMS_BINDING(DT)               \
   ffi::Ffi::Bind()                                    \
       .Ctx<ffi::ThreadPool>()                         \
@@ -1088,4 +1228,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenPlanChecksF64, PlanChecksImpl<ffi::F64>,
                               TRAJGEN_PLAN_CHECKS_BINDING(ffi::F64));
 
 // A C symbol that the Python side reads to check it loaded this file's library.
-extern "C" int trajgen_native_abi() { return 4; }
+extern "C" int trajgen_native_abi() { return 5; }

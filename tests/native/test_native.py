@@ -73,6 +73,28 @@ def test_state_jacobians_equal_forward_mode_through_sample_states():
                                    rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("count", [1, 7, 8, 29])  # whole and partial blocks of lanes
+def test_chained_state_jacobians_equal_the_product_with_the_chain(count):
+    # What the planner's Jacobian call uses: d states / d params times d params / d goal, written
+    # by the kernel, against the product of the plain kernel's Jacobian and the chain in JAX.
+    from trajgen.engine.planner import chain_jacobians
+
+    rng = np.random.default_rng(count)
+    for dtype, rtol in ((jnp.float64, 1e-12), (jnp.float32, 1e-5)):
+        with jax.enable_x64(dtype == jnp.float64):
+            params = jnp.asarray(_spiral_params(count, seed=count), dtype)
+            chain = jnp.asarray(rng.normal(size=(count, 5, 5)), dtype)
+            states, jac = native.sample_states_and_jacobian(params, 23)
+            chained_states, chained = native.sample_states_and_jacobian(params, 23, chain=chain)
+            assert chained.shape == (count, 23, 4, 5) and chained.dtype == dtype
+            np.testing.assert_array_equal(chained_states, states)
+            want = chain_jacobians(jac, chain)
+            scale = float(jnp.abs(want).max())
+            np.testing.assert_allclose(chained, want, rtol=rtol, atol=rtol * scale)
+    with pytest.raises(ValueError, match=r"chain must have shape \(3, 5, 5\)"):
+        native.sample_states_and_jacobian(jnp.ones((3, 5)), 4, chain=jnp.ones((3, 5)))
+
+
 def test_states_reject_bad_sample_counts_and_dtypes():
     with pytest.raises(ValueError, match="num_samples"):
         native.sample_states(jnp.ones((2, 5)), 1)

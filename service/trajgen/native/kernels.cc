@@ -583,16 +583,17 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
   }
 }
 
-// Values [q0, q0 + count) of N lanes in `row` (row[q * L + l]) to dst[n][0 .. count): by N x N
-// transposes of 16-byte vectors where the compiler has __builtin_shufflevector (4 float or 2
-// double lanes; SSE2 has the shuffles, so every clone does), the rest one by one.
+// Values [q0, q0 + count) of `lanes` <= N lanes in `row` (row[q * L + l]) to dst[n][0 .. count):
+// for N lanes by N x N transposes of 16-byte vectors where the compiler has
+// __builtin_shufflevector (N = 4 float or 2 double; SSE2 has the shuffles, so every clone does),
+// the rest one by one.
 template <typename T, int L>
-TRAJGEN_INLINE void StoreLanes(const T* row, int q0, int count, T* const* dst) {
+TRAJGEN_INLINE void StoreLanes(const T* row, int q0, int count, int lanes, T* const* dst) {
   constexpr int N = int(16 / sizeof(T));
   int q = 0;
 #ifdef TRAJGEN_HAS_SHUFFLEVECTOR
   typedef T V __attribute__((vector_size(16)));
-  for (; q + N <= count; q += N) {
+  for (; lanes == N && q + N <= count; q += N) {
     V c[N];
     for (int n = 0; n < N; ++n) std::memcpy(&c[n], row + (q0 + q + n) * L, sizeof(V));
     V r[N];
@@ -614,10 +615,11 @@ TRAJGEN_INLINE void StoreLanes(const T* row, int q0, int count, T* const* dst) {
   }
 #endif
   for (; q < count; ++q)
-    for (int n = 0; n < N; ++n) dst[n][q] = row[(q0 + q) * L + n];
+    for (int n = 0; n < lanes; ++n) dst[n][q] = row[(q0 + q) * L + n];
 }
 
-// Writes the block's rows (S, kRowValues, L) to the outputs of its first `lanes` trajectories.
+// Writes the block's rows (S, kRowValues, L) to the outputs of its first `lanes` trajectories,
+// N lanes at a time (the last group may be shorter).
 template <typename T, bool kJac>
 TRAJGEN_INLINE void StoreRows(const Spiral& s, int64_t t0, int lanes, const T* rows) {
   constexpr int L = kSpiralLanes<T, kJac>, W = kRowValues<kJac>, N = int(16 / sizeof(T));
@@ -625,25 +627,17 @@ TRAJGEN_INLINE void StoreRows(const Spiral& s, int64_t t0, int lanes, const T* r
   const int64_t S = s.samples;
   T* states = static_cast<T*>(s.states) + t0 * S * 5;
   T* jac = kJac ? static_cast<T*>(s.jac) + t0 * S * 20 : nullptr;
-  int l0 = 0;
-  for (; l0 + N <= lanes; l0 += N) {
+  for (int l0 = 0; l0 < lanes; l0 += N) {
+    const int group = std::min(N, lanes - l0);
     for (int64_t i = 0; i < S; ++i) {
       const T* row = rows + i * W * L + l0;
       T* dst[N];
-      for (int n = 0; n < N; ++n) dst[n] = states + ((l0 + n) * S + i) * 5;
-      StoreLanes<T, L>(row, 0, 5, dst);
+      for (int n = 0; n < group; ++n) dst[n] = states + ((l0 + n) * S + i) * 5;
+      StoreLanes<T, L>(row, 0, 5, group, dst);
       if constexpr (kJac) {
-        for (int n = 0; n < N; ++n) dst[n] = jac + ((l0 + n) * S + i) * 20;
-        StoreLanes<T, L>(row, 5, 20, dst);
+        for (int n = 0; n < group; ++n) dst[n] = jac + ((l0 + n) * S + i) * 20;
+        StoreLanes<T, L>(row, 5, 20, group, dst);
       }
-    }
-  }
-  for (int l = l0; l < lanes; ++l) {  // the last block's last few
-    for (int64_t i = 0; i < S; ++i) {
-      const T* row = rows + i * W * L + l;
-      for (int q = 0; q < 5; ++q) states[(l * S + i) * 5 + q] = row[q * L];
-      if constexpr (kJac)
-        for (int q = 0; q < 20; ++q) jac[(l * S + i) * 20 + q] = row[(5 + q) * L];
     }
   }
 }

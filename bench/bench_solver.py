@@ -245,13 +245,24 @@ def best_time(fn, repeats: int):
 
 
 def cpu_model() -> str:
+    """The CPU's model name with its family, model and widest vector extension, for example
+    "AMD EPYC (family 23, model 1; AVX2)": VMs often report only the brand, and machines that
+    share a name can differ by 3x (an AVX-512 core against an AVX2 one)."""
     try:
+        fields: dict[str, str] = {}
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+            if not line.strip():  # the first processor's block is enough
+                break
     except OSError:
-        pass
-    return platform.processor() or "unknown"
+        return platform.processor() or "unknown"
+    flags = set(fields.get("flags", "").split())
+    vector = next((name for flag, name in (("avx512f", "AVX-512"), ("avx2", "AVX2"),
+                                            ("avx", "AVX"), ("sse2", "SSE2")) if flag in flags),
+                  "no SIMD flags listed")
+    return (f"{fields.get('model name', 'unknown')} (family {fields.get('cpu family', '?')}, "
+            f"model {fields.get('model', '?')}; {vector})")
 
 
 def run_size(n: int, repeats: int) -> dict:

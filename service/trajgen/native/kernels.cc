@@ -4,7 +4,8 @@
 // neighbour region's tables into new arrays before it uses them, and the sampled states need a
 // cumulative sum, which becomes a reduce-window, over a short axis. Both are simple loops here;
 // the network also as one call from goal rows to trajectory parameters (GoalParamsImpl), and
-// the sampler also with a plan's endpoint error and flags (PlanChecksImpl).
+// the sampler also with a plan's endpoint error and flags (PlanChecksImpl), or with its Jacobian
+// multiplied by d params / d goal (SpiralChained).
 // The pure-JAX functions (trajgen.model.irbfn.apply_sparse, trajgen.core.spiral.sample_states)
 // stay the reference; tests/native compares the two, values and Jacobians.
 //

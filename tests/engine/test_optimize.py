@@ -87,12 +87,13 @@ def test_gradient_matches_finite_differences_of_the_cost(planner):
         row = jnp.asarray(columns_for(PROFILE), jnp.float64)
         cost = opt.goal_cost_fn(planner.config, variant)
 
-        def total(goal):
-            return cost(weights, goal, row, scenario)[0]
+        # jitted: run op by op, the 33 evaluations in float64 took about a minute
+        total = jax.jit(lambda goal: cost(weights, goal, row, scenario)[0])
+        gradient = jax.jit(jax.grad(total))
 
         for goal in GOALS[:3]:
             g = jnp.asarray(goal)
-            grad = np.asarray(jax.grad(total)(g))
+            grad = np.asarray(gradient(g))
             h = 1e-5
             fd = np.array([(total(g.at[j].add(h)) - total(g.at[j].add(-h))) / (2 * h)
                            for j in range(5)])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +33,7 @@ def _spiral_params(count: int, seed: int = 0) -> np.ndarray:
     return np.concatenate([knots, rng.uniform(0.5, 20.0, (count, 1))], axis=1)
 
 
+@functools.partial(jax.jit, static_argnums=1)  # op by op, float64 took seconds per call
 def _reference_states(params: jax.Array, num_samples: int) -> jax.Array:
     return jax.vmap(lambda p: spiral.sample_states(p, num_samples))(params)
 
@@ -60,8 +62,8 @@ def test_states_keep_any_leading_shape_and_vmap():
 def test_state_jacobians_equal_forward_mode_through_sample_states():
     with jax.enable_x64(True):
         params = jnp.asarray(_spiral_params(32, seed=1))
-        want = jax.vmap(jax.jacfwd(lambda p: spiral.sample_states(p, 40)))(params)  # (n, S, 5, 5)
-        got = jax.vmap(jax.jacfwd(lambda p: native.sample_states(p, 40)))(params)
+        want = jax.jit(jax.vmap(jax.jacfwd(lambda p: spiral.sample_states(p, 40))))(params)
+        got = jax.jit(jax.vmap(jax.jacfwd(lambda p: native.sample_states(p, 40))))(params)
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
         states, jac = native.sample_states_and_jacobian(params, 40)
         np.testing.assert_allclose(states, _reference_states(params, 40), atol=1e-11)
@@ -126,11 +128,11 @@ def test_network_equals_apply_sparse_in_float64(model):
     with jax.enable_x64(True):
         weights = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
         x = jnp.asarray(_goal_inputs(config, 400))
-        net = _native_network(config, native.net_tables(weights))
-        np.testing.assert_allclose(net(x), irbfn.apply_sparse(weights, config, x),
-                                   rtol=1e-10, atol=1e-9)
-        want = jax.vmap(jax.jacfwd(lambda q: irbfn.apply_sparse(weights, config, q)))(x)
-        got = jax.vmap(jax.jacfwd(net))(x)
+        net = jax.jit(_native_network(config, native.net_tables(weights)))
+        reference = jax.jit(lambda q: irbfn.apply_sparse(weights, config, q))
+        np.testing.assert_allclose(net(x), reference(x), rtol=1e-10, atol=1e-9)
+        want = jax.jit(jax.vmap(jax.jacfwd(reference)))(x)
+        got = jax.jit(jax.vmap(jax.jacfwd(net)))(x)
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-8)
 
 
@@ -190,12 +192,12 @@ def test_goal_params_kernel_equals_the_jax_network_and_columns_in_float64(model)
     with jax.enable_x64(True):
         weights = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
         tables = native.net_tables(weights)
-        want = predict_params(config, weights, jnp.asarray(goals))
+        want = jax.jit(lambda g: predict_params(config, weights, g))(jnp.asarray(goals))
         got = native.goal_params(jnp.asarray(goals), tables, net_layout(config))
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-9)
         # Its derivatives (and the values returned with them) are the JAX composition's.
-        jac = jax.vmap(jax.jacfwd(lambda g: predict_params(config, tables, g[None])[0]))
-        ref = jax.vmap(jax.jacfwd(lambda g: predict_params(config, weights, g[None])[0]))
+        jac = jax.jit(jax.vmap(jax.jacfwd(lambda g: predict_params(config, tables, g[None])[0])))
+        ref = jax.jit(jax.vmap(jax.jacfwd(lambda g: predict_params(config, weights, g[None])[0])))
         np.testing.assert_allclose(jac(jnp.asarray(goals[:64])), ref(jnp.asarray(goals[:64])),
                                    rtol=1e-9, atol=1e-8)
 
@@ -221,7 +223,7 @@ def test_goal_params_kernel_equals_the_jax_network_on_other_grids(grid):
                                     dtype=jnp.float64)
         weights = {**weights, "bias": jax.random.normal(jax.random.key(1), weights["bias"].shape,
                                                         jnp.float64)}
-        want = predict_params(config, weights, jnp.asarray(goals))
+        want = jax.jit(lambda g: predict_params(config, weights, g))(jnp.asarray(goals))
         got = native.goal_params(jnp.asarray(goals), native.net_tables(weights),
                                  net_layout(config))
         assert np.abs(np.asarray(want)).max() > 0.1  # a network that computes something

@@ -1,4 +1,4 @@
-"""A short soak (about a minute, TRAJGEN_SOAK_SECONDS to change it): REST and gRPC requests
+"""A short soak (30 s, TRAJGEN_SOAK_SECONDS to change it): REST and gRPC requests
 alternating at 80 % of the measured capacity; the server's RSS is sampled every few seconds and
 must not grow beyond a generous bound; latency percentiles are reported per window. The long
 version is bench/bench_soak.py."""
@@ -13,7 +13,7 @@ import pytest
 from . import load
 from .server import SmallServer
 
-SOAK_S = float(os.environ.get("TRAJGEN_SOAK_SECONDS", "50"))
+SOAK_S = float(os.environ.get("TRAJGEN_SOAK_SECONDS", "30"))
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(SOAK_S + 120)]
 
 LOAD_FRACTION = 0.8

@@ -22,6 +22,9 @@ from trajgen.limits import DEFAULT_VEHICLE
 from trajgen.model import irbfn
 from trajgen.model.predict import predict_params
 
+# The network in one compiled call per shape (op by op it took most of an evaluation's time).
+_predict = jax.jit(predict_params, static_argnums=0)
+
 # The paper's Table II (mean |endpoint error| on set P) and its "theoretical" column.
 PAPER_SET_P = {"x": 0.0264, "y": 0.0365, "theta": 0.0110}
 PAPER_BOUND = {"x": 0.0410, "y": 0.0410, "theta": 0.0008}
@@ -60,8 +63,7 @@ def set_w(config: irbfn.IRBFNConfig, n: int = 5000, seed: int = 0) -> np.ndarray
 
 def endpoint_errors(config: irbfn.IRBFNConfig, params: irbfn.Params, goals: np.ndarray) -> np.ndarray:
     """|endpoint of the predicted spiral - goal| for each goal. goals `(n, 5)` -> `(n, 3)`."""
-    predicted = np.asarray(predict_params(config, params, jnp.asarray(goals, jnp.float32)),
-                           np.float64)
+    predicted = np.asarray(_predict(config, params, jnp.asarray(goals, jnp.float32)), np.float64)
     with jax.enable_x64(True):
         poses = jax.jit(jax.vmap(lambda p: spiral.endpoint(p, panels=solver.VERIFY_PANELS)))(
             jnp.asarray(predicted))
@@ -116,12 +118,12 @@ def theoretical_bound(config: irbfn.IRBFNConfig, params: irbfn.Params, lut_goals
         lipschitz = np.maximum(lipschitz, slope.max(axis=0))
     s = max(steps)
     f_sup = np.abs(lut_params[keep][:, out_cols]).max(axis=0)
-    phi = np.asarray(predict_params(config, params, jnp.asarray(lut_goals[keep][:: 97], jnp.float32)))
+    phi = np.asarray(_predict(config, params, jnp.asarray(lut_goals[keep][:: 97], jnp.float32)))
     phi_sup = np.abs(phi[:, out_cols]).max(axis=0)
     rhs = (lipschitz * 2**1.5 * s + 2**0.5 * s * phi_sup + f_sup) / samples
-    predicted = np.asarray(predict_params(config, params, jnp.asarray(goals, jnp.float32)), np.float64)
+    predicted = np.asarray(_predict(config, params, jnp.asarray(goals, jnp.float32)), np.float64)
     with jax.enable_x64(True):
-        jac = np.asarray(jax.vmap(jax.jacfwd(spiral.endpoint))(jnp.asarray(predicted)))  # (n, 3, 5)
+        jac = np.asarray(jax.jit(jax.vmap(jax.jacfwd(spiral.endpoint)))(jnp.asarray(predicted)))  # (n, 3, 5)
     propagated = np.abs(jac[:, :, out_cols]) @ rhs  # (n, 3)
     return Bound(dict(zip(names, map(float, lipschitz))), float(s), int(samples),
                  dict(zip(names, map(float, rhs))), dict(zip(AXES, map(float, propagated.mean(0)))))
@@ -136,8 +138,8 @@ def plot_fig3(config: irbfn.IRBFNConfig, params: irbfn.Params, path: Path) -> No
 
     ys, thetas = np.linspace(-4, 4, 9), (-0.3, 0.0, 0.3)
     goals = np.array([[5.0, y, t, 0.0, 0.0] for y in ys for t in thetas])
-    predicted = predict_params(config, params, jnp.asarray(goals, jnp.float32))
-    states = np.asarray(jax.vmap(lambda p: spiral.sample_states(p, 100))(predicted))
+    predicted = _predict(config, params, jnp.asarray(goals, jnp.float32))
+    states = np.asarray(jax.jit(jax.vmap(lambda p: spiral.sample_states(p, 100)))(predicted))
     fig, ax = plt.subplots(figsize=(6, 6))
     colours = {-0.3: "tab:blue", 0.0: "tab:green", 0.3: "tab:red"}
     for goal, st in zip(goals, states):

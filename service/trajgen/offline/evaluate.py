@@ -123,7 +123,8 @@ def theoretical_bound(config: irbfn.IRBFNConfig, params: irbfn.Params, lut_goals
     rhs = (lipschitz * 2**1.5 * s + 2**0.5 * s * phi_sup + f_sup) / samples
     predicted = np.asarray(_predict(config, params, jnp.asarray(goals, jnp.float32)), np.float64)
     with jax.enable_x64(True):
-        jac = np.asarray(jax.jit(jax.vmap(jax.jacfwd(spiral.endpoint)))(jnp.asarray(predicted)))  # (n, 3, 5)
+        endpoint_jacobians = jax.jit(jax.vmap(jax.jacfwd(spiral.endpoint)))
+        jac = np.asarray(endpoint_jacobians(jnp.asarray(predicted)))  # (n, 3, 5)
     propagated = np.abs(jac[:, :, out_cols]) @ rhs  # (n, 3)
     return Bound(dict(zip(names, map(float, lipschitz))), float(s), int(samples),
                  dict(zip(names, map(float, rhs))), dict(zip(AXES, map(float, propagated.mean(0)))))

@@ -485,11 +485,12 @@ constexpr int64_t kMinNodesPerTask = 32768;
 template <bool kJac>
 constexpr int kRowValues = kJac ? 25 : 5;
 
-// One block of L trajectories from t0 (`lanes` of them real). Each sample's values are computed
-// for all lanes at once and kept lane by lane in `rows` (S, kRowValues, L); StoreRows then writes
-// them trajectory by trajectory. (Written lane by lane as they were computed, the 25 values of a
-// sample cost as much as the quadrature: stores of single lanes, and loads of registers spilled
-// just before.) kChain: the Jacobian is multiplied by s.chain (and kJac).
+// One block of L trajectories from t0 (lanes past the last trajectory repeat it, and StoreRows
+// does not write them). Each sample's values are computed for all lanes at once and kept lane by
+// lane in `rows` (S, kRowValues, L); StoreRows then writes them trajectory by trajectory.
+// (Written lane by lane as they were computed, the 25 values of a sample cost as much as the
+// quadrature: stores of single lanes, and loads of registers spilled just before.) kChain: the
+// Jacobian is multiplied by s.chain (and kJac).
 template <typename T, bool kJac, bool kChain>
 TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, int64_t t0,
                                 T* rows) {

@@ -13,7 +13,7 @@ import pytest
 from trajgen import native
 from trajgen.core import spiral
 from trajgen.limits import DEFAULT_VEHICLE, SERVING_TOLERANCE
-from trajgen.engine.planner import Planner, Variant
+from trajgen.engine.planner import Planner, Variant, chain_jacobians
 from trajgen.model import irbfn
 from trajgen.model.artifact import bundled_model_dir, load_model
 from trajgen.model.predict import net_layout, predict_params
@@ -79,8 +79,6 @@ def test_state_jacobians_equal_forward_mode_through_sample_states():
 def test_chained_state_jacobians_equal_the_product_with_the_chain(count):
     # What the planner's Jacobian call uses: d states / d params times d params / d goal, written
     # by the kernel, against the product of the plain kernel's Jacobian and the chain in JAX.
-    from trajgen.engine.planner import chain_jacobians
-
     rng = np.random.default_rng(count)
     for dtype, rtol in ((jnp.float64, 1e-12), (jnp.float32, 1e-5)):
         with jax.enable_x64(dtype == jnp.float64):

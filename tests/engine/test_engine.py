@@ -132,6 +132,27 @@ def test_a_new_variant_compiles_off_the_device_thread(planner):
                                rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.timeout(300)
+def test_a_cold_request_waits_for_one_background_bucket_not_a_whole_warm_up(planner):
+    """Another variant's background warm-up yields to a waiting request after each bucket."""
+    first, second = Variant(num_samples=29, jacobians=True), Variant(num_samples=31)
+    goals = _goals(2, 5)
+
+    async def scenario():
+        engine = Engine(planner, BatcherConfig(max_delay_s=0.0), warmup_variants=(VARIANT,))
+        await engine.start()
+        try:
+            await engine.generate(goals, first, timeout_s=120)  # its other buckets queue up
+            await engine.generate(goals, second, timeout_s=120)
+            return [size for size in planner.buckets if planner.is_warm(first, size)]
+        finally:
+            await engine.stop()  # drops first's buckets not started yet
+
+    first_warm = asyncio.run(scenario())
+    assert planner.bucket_of(len(goals)) in first_warm
+    assert len(first_warm) < len(planner.buckets), first_warm  # second did not wait for them all
+
+
 def test_compiled_variants_are_bounded_least_recently_used_first(planner, monkeypatch):
     from trajgen.engine import planner as planner_module
 

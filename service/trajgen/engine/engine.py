@@ -115,6 +115,20 @@ class Engine:
         self.planner.warmup([variant], rows=rows)
         self.metrics.variant_compiles.observe(time.perf_counter() - t0)
 
+    def _compile_next_bucket(self, variant: Variant) -> None:
+        """Compile thread: variant's smallest cold bucket, then queue the next one behind what
+        has been queued meanwhile, so a request waiting for its own bucket of another variant
+        waits for one bucket's compile at most, not for a whole background warm-up."""
+        cold = [size for size in self.planner.buckets if not self.planner.is_warm(variant, size)]
+        if not cold:
+            return
+        self._compile(variant, cold[0])
+        if len(cold) > 1:
+            try:
+                self._compiler.submit(self._compile_next_bucket, variant)
+            except RuntimeError:  # shut down (`stop`)
+                pass
+
     async def _compiled(self, variant: Variant, rows: int,
                         timeout_s: float | None) -> float | None:
         """Wait (up to timeout_s) until variant, not warm for `rows` rows, is compiled for them;
@@ -122,7 +136,7 @@ class Engine:
 
         A cold variant compiles on the compile thread, first the bucket this request runs in
         (requests waiting for the same bucket share it), then its other buckets in the
-        background; the device thread never stalls on a compile for this request and requests
+        background, one at a time (`_compile_next_bucket`); the device thread never stalls on a compile for this request and requests
         of warm variants are not held up. (A batch that coalesces rows into a bucket not
         compiled yet still compiles it where it runs.) The compilation goes on when a waiter's
         deadline passes: the variant is warm for the next request.
@@ -136,7 +150,7 @@ class Engine:
             self._compiling[key] = future
             future.add_done_callback(lambda _: self._compiling.pop(key, None))
             # then every other bucket, behind it on the same thread; nobody waits for these
-            loop.run_in_executor(self._compiler, self._compile, variant, None)
+            self._compiler.submit(self._compile_next_bucket, variant)
         timeout = self.config.default_timeout_s if timeout_s is None else timeout_s
         try:
             await asyncio.wait_for(asyncio.shield(future), timeout)

@@ -41,8 +41,13 @@ proto: $(STAMP)
 	$(PY) -m trajgen.transports.proto.generate
 	$(PY) -m trajgen_client._proto.generate
 
+# The suite in two parts (tests/conftest.py): most of it on TEST_WORKERS processes, a module on
+# one of them; then, alone, the tests that time deadlines, overload and latency on the wall clock.
+TEST_WORKERS ?= 2
+
 test: system-deps $(STAMP)  # system-deps first: its g++ builds the native kernels (setup.py)
-	$(PY) -m pytest
+	$(PY) -m pytest -m 'not serial' -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -m serial
 
 # Only the client tests (Python, Node via npm ci, C++ via cmake).
 test-clients: system-deps $(STAMP)

@@ -3,6 +3,11 @@
 Both are module-scoped: a module that compiles variants (or counts compilations) never sees what
 another module compiled. A module that needs other settings defines its own fixture of the same
 name, which takes precedence.
+
+`make test` runs the suite in two parts: most of it on two workers (pytest-xdist, a module's
+tests together on one worker, so its fixtures are built once), then the tests that time how
+promptly something happens (`serial`, below) alone, so that no other worker's compilations can
+delay what they time.
 """
 
 from __future__ import annotations
@@ -12,6 +17,25 @@ import pytest
 from trajgen.engine.planner import Planner
 
 from tests.transports.harness import TEST_BUCKETS, ServiceThread, make_settings
+
+# Tests (node-id prefixes) that assert deadlines, overload, drain or latency on the wall clock.
+SERIAL_TESTS = (
+    "tests/reliability/test_overload.py",
+    "tests/reliability/test_soak.py",
+    "tests/reliability/test_storm.py",
+    "tests/reliability/test_slow_clients.py",
+    "tests/reliability/test_faults.py::test_sigterm_under_load",
+    "tests/engine/test_batcher.py",
+    "tests/engine/test_compiled.py",  # runs the batcher's tests on its Python source
+    "tests/clients/test_python_client.py",
+    "tests/transports/test_serve.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.nodeid.startswith(SERIAL_TESTS):
+            item.add_marker(pytest.mark.serial)
 
 
 @pytest.fixture(scope="module")

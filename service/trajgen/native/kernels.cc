@@ -436,8 +436,8 @@ struct Spiral {
 };
 
 // sin and cos by the reduction and series of trajgen.core.trig. The rounding adds and subtracts
-// 1.5 * 2^mantissa (ties to even, like jnp.round) and every branch is a select, so that loops
-// calling this vectorise (with -fno-trapping-math).
+// 1.5 * 2^mantissa (ties to even, like jnp.round) and every branch is a select or bit
+// arithmetic, so that loops calling this vectorise (with -fno-trapping-math).
 template <typename T>
 struct SinCosConstants {
   T p0, p1, p2;
@@ -456,19 +456,30 @@ template <typename T>
 TRAJGEN_INLINE void SinCos(T th, const SinCosConstants<T>& k, T& sin_out, T& cos_out) {
   const T two_over_pi = T(0.63661977236758134307553505349005744813783858296182579499);
   const T limit = T(0.7853981633974483) + T(1e-3);
-  const T q = (th * two_over_pi + kRound<T>) - kRound<T>;
+  // q = th * 2/pi rounded, ties to even. The low bits of `shifted` are q's two's complement
+  // (mod 2^22 in float, 2^51 in double), so its two lowest are the quadrant, q mod 4, as
+  // trig.sincos takes it from k; the two differ only past |th| ~ 1e7 rad (float), where both
+  // are bounded garbage. (Its int cast, clamped to keep it defined, and the selects on the
+  // quadrant were a third of the sampler's instructions.)
+  const T shifted = th * two_over_pi + kRound<T>;
+  const T q = shifted - kRound<T>;
   T r = ((th - q * k.p0) - q * k.p1) - q * k.p2;
   r = r < -limit ? -limit : r;
   r = r > limit ? limit : r;
   const T r2 = r * r;
   const T sr = r + r * r2 * Horner<SeriesTerms<T>::kSin>(r2, k.sin_c);
   const T cr = T(1) + r2 * Horner<SeriesTerms<T>::kCos>(r2, k.cos_c);
-  T qc = q < T(-1073741824.0) ? T(-1073741824.0) : q;  // keeps the cast defined
-  qc = qc > T(1073741824.0) ? T(1073741824.0) : qc;
-  const int32_t quadrant = static_cast<int32_t>(qc) & 3;
-  const T sv = (quadrant & 1) ? cr : sr, cv = (quadrant & 1) ? sr : cr;
-  sin_out = (quadrant & 2) ? -sv : sv;
-  cos_out = ((quadrant + 1) & 2) ? -cv : cv;
+  using Bits = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
+  constexpr int kSignShift = 8 * sizeof(T) - 2;  // quadrant bit 1 to the sign bit
+  Bits quadrant, sr_bits, cr_bits;
+  std::memcpy(&quadrant, &shifted, sizeof(T));
+  std::memcpy(&sr_bits, &sr, sizeof(T));
+  std::memcpy(&cr_bits, &cr, sizeof(T));
+  const Bits odd = Bits(0) - (quadrant & 1);  // all ones in quadrants 1 and 3: sin, cos swap
+  const Bits sin_bits = ((sr_bits & ~odd) | (cr_bits & odd)) ^ ((quadrant & 2) << kSignShift);
+  const Bits cos_bits = ((cr_bits & ~odd) | (sr_bits & odd)) ^ (((quadrant + 1) & 2) << kSignShift);
+  std::memcpy(&sin_out, &sin_bits, sizeof(T));
+  std::memcpy(&cos_out, &cos_bits, sizeof(T));
 }
 
 // Trajectories are computed L at a time, one per SIMD lane: every step of the quadrature and of
@@ -479,6 +490,8 @@ constexpr int kLanes = 8;
 template <typename T, bool kJac>
 constexpr int kSpiralLanes = kJac ? kLanes : int(64 / sizeof(T));
 constexpr int64_t kMinNodesPerTask = 32768;
+// Quadrature nodes whose sin and cos SpiralBlock computes in one loop (rounded to whole gaps).
+constexpr int64_t kChunkNodes = 32;
 
 // The values of one sample row per trajectory: the state (s, x, y, theta, kappa), and with the
 // Jacobian its 20 derivatives after it.
@@ -488,12 +501,14 @@ constexpr int kRowValues = kJac ? 25 : 5;
 // One block of L trajectories from t0 (lanes past the last trajectory repeat it, and StoreRows
 // does not write them). Each sample's values are computed for all lanes at once and kept lane by
 // lane in `rows` (S, kRowValues, L); StoreRows then writes them trajectory by trajectory.
+// th_s, sn_s, cn_s: scratch for the headings, sines and cosines of a chunk of nodes, lane by
+// lane (chunk nodes * L each, SpiralBlocks).
 // (Written lane by lane as they were computed, the 25 values of a sample cost as much as the
 // quadrature: stores of single lanes, and loads of registers spilled just before.) kChain: the
 // Jacobian is multiplied by s.chain (and kJac).
 template <typename T, bool kJac, bool kChain>
 TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, int64_t t0,
-                                T* rows) {
+                                T* rows, T* th_s, T* sn_s, T* cn_s) {
   constexpr int L = kSpiralLanes<T, kJac>, W = kRowValues<kJac>;
   const int64_t S = s.samples, m = s.per_gap, G = (S - 1) * m;
   const T* hn = static_cast<const T*>(s.heading_nodes);
@@ -522,25 +537,8 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
   // d x / d sf = sum w (cos - theta sin), d y / d sf = sum w (sin + theta cos).
   T xs0[L] = {}, xs1[L] = {}, xs2[L] = {}, xs3[L] = {}, yc0[L] = {}, yc1[L] = {}, yc2[L] = {},
     yc3[L] = {}, xsf[L] = {}, ysf[L] = {};
-  for (int64_t i = 0; i < S; ++i) {
-    for (int64_t j = (i - 1) * m; i > 0 && j < i * m; ++j) {
-      const T w = wn[j], h0 = hn[j], h1 = hn[G + j], h2 = hn[2 * G + j], h3 = hn[3 * G + j];
-#pragma omp simd
-      for (int l = 0; l < L; ++l) {
-        const T th = sf[l] * (k0[l] * h0 + k1[l] * h1 + k2[l] * h2 + k3[l] * h3);
-        T sn, cn;
-        SinCos<T>(th, kc, sn, cn);
-        const T ws = w * sn, wc = w * cn;
-        x[l] += sf[l] * wc;
-        y[l] += sf[l] * ws;
-        if constexpr (kJac) {
-          xs0[l] += h0 * ws; xs1[l] += h1 * ws; xs2[l] += h2 * ws; xs3[l] += h3 * ws;
-          yc0[l] += h0 * wc; yc1[l] += h1 * wc; yc2[l] += h2 * wc; yc3[l] += h3 * wc;
-          xsf[l] += wc - th * ws;
-          ysf[l] += ws + th * wc;
-        }
-      }
-    }
+  // The state (and derivatives) at sample i, from the sums so far.
+  const auto write_row = [&](int64_t i) __attribute__((always_inline)) {
     const T a0 = hs[i], a1 = hs[S + i], a2 = hs[2 * S + i], a3 = hs[3 * S + i];
     const T b0 = cs[i], b1 = cs[S + i], b2 = cs[2 * S + i], b3 = cs[3 * S + i];
     T* row = rows + i * W * L;  // row[q * L + l]
@@ -581,6 +579,50 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
 #pragma omp simd
           for (int l = 0; l < L; ++l) d[(r * 5 + k) * L + l] = out[k][l];
       }
+    }
+  };
+  // The nodes in chunks of whole gaps, about kChunkNodes nodes for all lanes at once: their
+  // headings, then sin and cos as one flat loop of independent iterations, then each gap's
+  // running sums and the state at its end. (Node by node, the AVX2 machine of
+  // docs/benchmarks.md waited on each node's chain of some 100 cycles of latency: its window
+  // holds about one node's instructions.)
+  const int64_t gaps = S - 1, gaps_per_chunk = std::max<int64_t>(1, kChunkNodes / m);
+  write_row(0);
+  for (int64_t g0 = 0; g0 < gaps; g0 += gaps_per_chunk) {
+    const int64_t g1 = std::min(gaps, g0 + gaps_per_chunk), j0 = g0 * m, count = (g1 - g0) * m;
+    for (int64_t jj = 0; jj < count; ++jj) {
+      const int64_t j = j0 + jj;
+      const T h0 = hn[j], h1 = hn[G + j], h2 = hn[2 * G + j], h3 = hn[3 * G + j];
+#pragma omp simd
+      for (int l = 0; l < L; ++l)
+        th_s[jj * L + l] = sf[l] * (k0[l] * h0 + k1[l] * h1 + k2[l] * h2 + k3[l] * h3);
+    }
+#pragma omp simd
+    for (int64_t q = 0; q < count * L; ++q) {
+      T sn, cn;
+      SinCos<T>(th_s[q], kc, sn, cn);
+      sn_s[q] = sn;
+      cn_s[q] = cn;
+    }
+    for (int64_t g = g0; g < g1; ++g) {
+      for (int64_t jj = (g - g0) * m; jj < (g - g0 + 1) * m; ++jj) {
+        const int64_t j = j0 + jj;
+        const T w = wn[j], h0 = hn[j], h1 = hn[G + j], h2 = hn[2 * G + j], h3 = hn[3 * G + j];
+#pragma omp simd
+        for (int l = 0; l < L; ++l) {
+          const T th = th_s[jj * L + l];
+          const T ws = w * sn_s[jj * L + l], wc = w * cn_s[jj * L + l];
+          x[l] += sf[l] * wc;
+          y[l] += sf[l] * ws;
+          if constexpr (kJac) {
+            xs0[l] += h0 * ws; xs1[l] += h1 * ws; xs2[l] += h2 * ws; xs3[l] += h3 * ws;
+            yc0[l] += h0 * wc; yc1[l] += h1 * wc; yc2[l] += h2 * wc; yc3[l] += h3 * wc;
+            xsf[l] += wc - th * ws;
+            ysf[l] += ws + th * wc;
+          }
+        }
+      }
+      write_row(g + 1);
     }
   }
 }
@@ -650,8 +692,13 @@ TRAJGEN_INLINE void SpiralBlocks(const Spiral& s, const SinCosConstants<T>& kc, 
                                  int64_t end) {
   constexpr int L = kSpiralLanes<T, kJac>;
   std::vector<T> rows(static_cast<size_t>(s.samples) * kRowValues<kJac> * L);
+  const int64_t chunk = std::max<int64_t>(1, kChunkNodes / s.per_gap) * s.per_gap * L;
+  std::vector<T> nodes(static_cast<size_t>(chunk) * 3);
+  T* th = nodes.data();
+  T* sn = th + chunk;
+  T* cn = sn + chunk;
   for (int64_t t0 = begin; t0 < end; t0 += L) {
-    SpiralBlock<T, kJac, kChain>(s, kc, t0, rows.data());
+    SpiralBlock<T, kJac, kChain>(s, kc, t0, rows.data(), th, sn, cn);
     StoreRows<T, kJac>(s, t0, static_cast<int>(std::min<int64_t>(L, end - t0)), rows.data());
   }
 }

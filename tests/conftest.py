@@ -12,6 +12,10 @@ delay what they time.
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
 import pytest
 
 from trajgen.engine.planner import Planner
@@ -30,6 +34,19 @@ SERIAL_TESTS = (
     "tests/clients/test_python_client.py",
     "tests/transports/test_serve.py",
 )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """A persistent JAX compilation cache for this test process (each xdist worker its own):
+    the modules' planners compile the same variants again, and then load them from here."""
+    if os.environ.get("TRAJGEN_TEST_COMPILE_CACHE", "1") == "0":
+        return
+    import jax
+
+    path = tempfile.mkdtemp(prefix="trajgen-test-jax-cache-")
+    config.add_cleanup(lambda: shutil.rmtree(path, ignore_errors=True))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

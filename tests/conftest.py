@@ -1,7 +1,8 @@
 """Fixtures many test modules share: a planner with the small test buckets, a running service.
 
 Both are module-scoped: a module that compiles variants (or counts compilations) never sees what
-another module compiled. A module that needs other settings defines its own fixture of the same
+another module compiled (the persistent compilation cache below only makes compiling
+faster). A module that needs other settings defines its own fixture of the same
 name, which takes precedence.
 
 `make test` runs the suite in two parts: most of it on two workers (pytest-xdist, a module's
@@ -16,6 +17,7 @@ import os
 import shutil
 import tempfile
 
+import jax
 import pytest
 
 from trajgen.engine.planner import Planner
@@ -41,8 +43,6 @@ def pytest_configure(config: pytest.Config) -> None:
     the modules' planners compile the same variants again, and then load them from here."""
     if os.environ.get("TRAJGEN_TEST_COMPILE_CACHE", "1") == "0":
         return
-    import jax
-
     path = tempfile.mkdtemp(prefix="trajgen-test-jax-cache-")
     config.add_cleanup(lambda: shutil.rmtree(path, ignore_errors=True))
     jax.config.update("jax_compilation_cache_dir", path)

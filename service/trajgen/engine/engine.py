@@ -136,10 +136,11 @@ class Engine:
 
         A cold variant compiles on the compile thread, first the bucket this request runs in
         (requests waiting for the same bucket share it), then its other buckets in the
-        background, one at a time (`_compile_next_bucket`); the device thread never stalls on a compile for this request and requests
-        of warm variants are not held up. (A batch that coalesces rows into a bucket not
-        compiled yet still compiles it where it runs.) The compilation goes on when a waiter's
-        deadline passes: the variant is warm for the next request.
+        background, one at a time (`_compile_next_bucket`); the device thread never stalls on a
+        compile for this request and requests of warm variants are not held up. (A batch that
+        coalesces rows into a bucket not compiled yet still compiles it where it runs.) The
+        compilation goes on when a waiter's deadline passes: the variant is warm for the next
+        request.
         """
         t0 = time.monotonic()
         key = (variant, self.planner.bucket_of(rows))

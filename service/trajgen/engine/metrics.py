@@ -116,7 +116,7 @@ class EngineMetrics:
                                      "Time to compile every bucket at start-up", registry=r)
         self.variant_compiles = Histogram(
             "trajgen_variant_compile_seconds",
-            "Time to compile every bucket of a variant first used after start-up",
+            "Time to compile one bucket of a variant first used after start-up",
             buckets=(0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0), registry=r)
         self.ready = Gauge("trajgen_ready", "1 once the model is loaded and warmed up", registry=r)
         self.in_flight_rejections = Counter(

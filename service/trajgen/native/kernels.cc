@@ -490,8 +490,10 @@ constexpr int kLanes = 8;
 template <typename T, bool kJac>
 constexpr int kSpiralLanes = kJac ? kLanes : int(64 / sizeof(T));
 constexpr int64_t kMinNodesPerTask = 32768;
-// Quadrature nodes whose sin and cos SpiralBlock computes in one loop (rounded to whole gaps).
+// Quadrature nodes whose sin and cos SpiralBlock computes in one loop, as whole gaps (at least
+// one gap).
 constexpr int64_t kChunkNodes = 32;
+inline int64_t GapsPerChunk(int64_t per_gap) { return std::max<int64_t>(1, kChunkNodes / per_gap); }
 
 // The values of one sample row per trajectory: the state (s, x, y, theta, kappa), and with the
 // Jacobian its 20 derivatives after it.
@@ -586,7 +588,7 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
   // running sums and the state at its end. (Node by node, the AVX2 machine of
   // docs/benchmarks.md waited on each node's chain of some 100 cycles of latency: its window
   // holds about one node's instructions.)
-  const int64_t gaps = S - 1, gaps_per_chunk = std::max<int64_t>(1, kChunkNodes / m);
+  const int64_t gaps = S - 1, gaps_per_chunk = GapsPerChunk(m);
   write_row(0);
   for (int64_t g0 = 0; g0 < gaps; g0 += gaps_per_chunk) {
     const int64_t g1 = std::min(gaps, g0 + gaps_per_chunk), j0 = g0 * m, count = (g1 - g0) * m;
@@ -692,7 +694,7 @@ TRAJGEN_INLINE void SpiralBlocks(const Spiral& s, const SinCosConstants<T>& kc, 
                                  int64_t end) {
   constexpr int L = kSpiralLanes<T, kJac>;
   std::vector<T> rows(static_cast<size_t>(s.samples) * kRowValues<kJac> * L);
-  const int64_t chunk = std::max<int64_t>(1, kChunkNodes / s.per_gap) * s.per_gap * L;
+  const int64_t chunk = GapsPerChunk(s.per_gap) * s.per_gap * L;
   std::vector<T> nodes(static_cast<size_t>(chunk) * 3);
   T* th = nodes.data();
   T* sn = th + chunk;

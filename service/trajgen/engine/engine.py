@@ -108,8 +108,8 @@ class Engine:
             release_cpu()
             self._loop_cpu = None
 
-    def _compile(self, variant: Variant, rows: int | None) -> None:
-        """Compile thread: compile variant for the bucket of `rows` rows (None: every bucket)."""
+    def _compile(self, variant: Variant, rows: int) -> None:
+        """Compile thread: compile variant for the bucket of `rows` rows."""
         self._unpin_worker()
         t0 = time.perf_counter()
         self.planner.warmup([variant], rows=rows)

@@ -61,7 +61,7 @@ _TARGETS = {
     ("plan_checks", False, np.dtype(np.float32)): "TrajgenPlanChecksF32",
     ("plan_checks", False, np.dtype(np.float64)): "TrajgenPlanChecksF64",
 }
-_ABI = 5  # kernels.cc's trajgen_native_abi()
+_ABI = 6  # kernels.cc's trajgen_native_abi()
 
 
 def library_path() -> Path | None:
@@ -136,21 +136,22 @@ class NetTables(NamedTuple):
     """The sparse IRBFN's weights in the kernel's layout (centres along the last axis).
 
     Attributes:
-      centres: `(R, D, K)`.
+      scaled_centres: `(R, D, K)` centre times inverse width, so that the kernel's scaled
+        offset (x - centre) * inv_width is x * inv_width - scaled_centre (one fused multiply-add).
       inv_widths: `(R, D, K)` exp(-log_width).
       weights: `(R, O, K)` the per-region linear heads.
       bias: `(R, O)`.
     """
 
-    centres: Array
+    scaled_centres: Array
     inv_widths: Array
     weights: Array
     bias: Array
 
 
-# The kernel sums centres in blocks of this many SIMD lanes (kernels.cc, kNetLanes): `net_tables`
-# pads each region's centres to a multiple of it with centres of weight 0, which add exactly 0.
-CENTRE_BLOCK = 16
+# The kernel sums centres in blocks of this many (kernels.cc, kCentreBlock): `net_tables` pads
+# each region's centres to a multiple of it with centres of weight 0, which add exactly 0.
+CENTRE_BLOCK = 8
 
 
 def net_tables(params: dict[str, Any]) -> NetTables:
@@ -158,10 +159,11 @@ def net_tables(params: dict[str, Any]) -> NetTables:
     centres padded to a multiple of `CENTRE_BLOCK` (centre 0, inverse width 0, weight 0)."""
     k = np.shape(params["centres"][0])[-1]
     pad = [(0, 0), (0, 0), (0, -k % CENTRE_BLOCK)]
+    centres = jnp.stack([jnp.asarray(c) for c in params["centres"]], axis=1)
+    inv_widths = jnp.stack([jnp.exp(-jnp.asarray(w)) for w in params["log_widths"]], axis=1)
     return NetTables(
-        centres=jnp.pad(jnp.stack([jnp.asarray(c) for c in params["centres"]], axis=1), pad),
-        inv_widths=jnp.pad(jnp.stack([jnp.exp(-jnp.asarray(w)) for w in params["log_widths"]],
-                                     axis=1), pad),
+        scaled_centres=jnp.pad(centres * inv_widths, pad),
+        inv_widths=jnp.pad(inv_widths, pad),
         weights=jnp.pad(jnp.moveaxis(jnp.asarray(params["weights"]), -1, 1), pad),
         bias=jnp.asarray(params["bias"]),
     )
@@ -174,7 +176,7 @@ def skip_below(dtype: Any) -> float:
 
 
 def _net_attrs(tables: NetTables, regions: Array, dtype: Any) -> dict[str, Any]:
-    num_regions, inputs, centres = tables.centres.shape[-3:]
+    num_regions, inputs, centres = tables.scaled_centres.shape[-3:]
     return {"inputs": np.int64(inputs), "outputs": np.int64(tables.bias.shape[-1]),
             "centres_per_region": np.int64(centres), "num_regions": np.int64(num_regions),
             "regions_per_row": np.int64(regions.shape[-1]),
@@ -269,7 +271,7 @@ def goal_params(goals: Array, tables: NetTables, layout: NetLayout) -> Array:
              for name, value in layout._asdict().items()}
     result = jax.ShapeDtypeStruct((*goals.shape[:-1], len(layout.param_sources)), goals.dtype)
     return _call(target, [result], goals, *tables, goal_width=np.int64(goals.shape[-1]),
-                 centres_per_region=np.int64(tables.centres.shape[-1]),
+                 centres_per_region=np.int64(tables.scaled_centres.shape[-1]),
                  skip_below=np.float64(skip_below(goals.dtype)), **attrs)
 
 

@@ -48,7 +48,8 @@ ffi::Error SizeError(const char* what) {
 // ---------------------------------------------------------------------------------------------
 // Sparse IRBFN: per-region outputs for each (row, neighbour) pair
 //
-//   z_d   = (xn[n, d] - centres[r, d, k]) * inv_widths[r, d, k]
+//   z_d   = xn[n, d] * inv_widths[r, d, k] - scaled_centres[r, d, k]
+//           (scaled_centres = centres * inv_widths, precomputed: one fused multiply-add)
 //   phi_k = 1 / (1 + sum_d z_d^2)                       (inverse quadratic kernel)
 //   out[n, p, o] = bias[r, o] + sum_k weights[r, o, k] phi_k,   r = regions[n, p]
 //   jac[n, p, o, d] = sum_k weights[r, o, k] (-2 phi_k^2 z_d inv_widths[r, d, k])
@@ -62,7 +63,7 @@ struct Net {
   const void* xn;
   const int32_t* regions;
   const void* gamma;
-  const void* centres;
+  const void* scaled_centres;
   const void* inv_widths;
   const void* weights;
   const void* bias;
@@ -76,7 +77,7 @@ template <typename T>
 TRAJGEN_INLINE void NetPairGeneric(const Net& s, int64_t pair, int64_t r, T* phi, T* grad) {
   const int64_t K = s.centres_per_region, D = s.inputs, O = s.outputs;
   const T* x = static_cast<const T*>(s.xn) + (pair / s.per_row) * D;
-  const T* c = static_cast<const T*>(s.centres) + r * D * K;
+  const T* c = static_cast<const T*>(s.scaled_centres) + r * D * K;
   const T* iw = static_cast<const T*>(s.inv_widths) + r * D * K;
   const T* w = static_cast<const T*>(s.weights) + r * O * K;
   const T* b = static_cast<const T*>(s.bias) + r * O;
@@ -85,7 +86,7 @@ TRAJGEN_INLINE void NetPairGeneric(const Net& s, int64_t pair, int64_t r, T* phi
   for (int64_t k = 0; k < K; ++k) phi[k] = T(0);
   for (int64_t d = 0; d < D; ++d) {
     for (int64_t k = 0; k < K; ++k) {
-      const T z = (x[d] - c[d * K + k]) * iw[d * K + k];
+      const T z = x[d] * iw[d * K + k] - c[d * K + k];
       phi[k] += z * z;
     }
   }
@@ -98,7 +99,7 @@ TRAJGEN_INLINE void NetPairGeneric(const Net& s, int64_t pair, int64_t r, T* phi
   if (jac == nullptr) return;
   for (int64_t d = 0; d < D; ++d) {
     for (int64_t k = 0; k < K; ++k) {
-      const T z = (x[d] - c[d * K + k]) * iw[d * K + k];
+      const T z = x[d] * iw[d * K + k] - c[d * K + k];
       grad[k] = T(-2) * phi[k] * phi[k] * z * iw[d * K + k];
     }
     for (int64_t q = 0; q < O; ++q) {
@@ -109,8 +110,10 @@ TRAJGEN_INLINE void NetPairGeneric(const Net& s, int64_t pair, int64_t r, T* phi
   }
 }
 
-// Centres per SIMD block of NetPair43's lane-wise sums (`native.CENTRE_BLOCK`).
+// NetPair43's lane-wise sums: kNetLanes lanes; a region's centres come in whole blocks of
+// kCentreBlock (`native.CENTRE_BLOCK`), the last block of 16 lanes maybe half full.
 constexpr int64_t kNetLanes = 16;
+constexpr int64_t kCentreBlock = 8;
 
 #if defined(__has_builtin)
 #if __has_builtin(__builtin_shufflevector)  // GCC 12 and later, Clang
@@ -148,7 +151,7 @@ template <typename T>
 TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
   const int64_t K = s.centres_per_region;
   const T* x = static_cast<const T*>(s.xn) + (pair / s.per_row) * 4;
-  const T* c = static_cast<const T*>(s.centres) + r * 4 * K;
+  const T* c = static_cast<const T*>(s.scaled_centres) + r * 4 * K;
   const T* iw = static_cast<const T*>(s.inv_widths) + r * 4 * K;
   const T* w = static_cast<const T*>(s.weights) + r * 3 * K;
   const T* b = static_cast<const T*>(s.bias) + r * 3;
@@ -157,22 +160,37 @@ TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
   const T *i0 = iw, *i1 = iw + K, *i2 = iw + 2 * K, *i3 = iw + 3 * K;
   const T *w0 = w, *w1 = w + K, *w2 = w + 2 * K;
   T* out = static_cast<T*>(s.out) + pair * 3;
-  if (s.jac == nullptr && K % kNetLanes == 0) {
+  // phi of centre k; z_d = x_d iw_d - scaled centre_d is one fused multiply-add (where the ISA
+  // has it).
+  const auto phi_at = [&](int64_t k) __attribute__((always_inline)) {
+    const T z0 = x0 * i0[k] - c0[k], z1 = x1 * i1[k] - c1[k];
+    const T z2 = x2 * i2[k] - c2[k], z3 = x3 * i3[k] - c3[k];
+    return T(1) / (T(1) + z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3);
+  };
+  if (s.jac == nullptr && K % kCentreBlock == 0) {
     // Lane-wise sums, added up once at the end by halves (SumLanes). The compiler's own
     // reduction spills its vector accumulators and adds them up lane by lane, and so did a loop
-    // over the lanes of arrays: either cost as much as the loop (K = 100 + 12 zero-weight
-    // padding centres, `native.net_tables`).
+    // over the lanes of arrays: either cost as much as the loop. K = 100 centres + 4 of weight
+    // 0 (`native.net_tables`): 6 blocks of 16 lanes, then 8 centres in lanes 0-7, which adds
+    // what 8 more zero-weight centres in lanes 8-15 would (exactly 0).
     T l0[kNetLanes] = {}, l1[kNetLanes] = {}, l2[kNetLanes] = {};
-    for (int64_t k0 = 0; k0 < K; k0 += kNetLanes) {
+    int64_t k0 = 0;
+    for (; k0 + kNetLanes <= K; k0 += kNetLanes) {
 #pragma omp simd
       for (int l = 0; l < kNetLanes; ++l) {
-        const int64_t k = k0 + l;
-        const T z0 = (x0 - c0[k]) * i0[k], z1 = (x1 - c1[k]) * i1[k];
-        const T z2 = (x2 - c2[k]) * i2[k], z3 = (x3 - c3[k]) * i3[k];
-        const T phi = T(1) / (T(1) + z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3);
-        l0[l] += phi * w0[k];
-        l1[l] += phi * w1[k];
-        l2[l] += phi * w2[k];
+        const T phi = phi_at(k0 + l);
+        l0[l] += phi * w0[k0 + l];
+        l1[l] += phi * w1[k0 + l];
+        l2[l] += phi * w2[k0 + l];
+      }
+    }
+    if (k0 < K) {
+#pragma omp simd
+      for (int l = 0; l < kCentreBlock; ++l) {
+        const T phi = phi_at(k0 + l);
+        l0[l] += phi * w0[k0 + l];
+        l1[l] += phi * w1[k0 + l];
+        l2[l] += phi * w2[k0 + l];
       }
     }
     out[0] = b[0] + SumLanes<T>(l0);
@@ -184,9 +202,7 @@ TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
     T a0 = T(0), a1 = T(0), a2 = T(0);
 #pragma omp simd reduction(+ : a0, a1, a2)
     for (int64_t k = 0; k < K; ++k) {
-      const T z0 = (x0 - c0[k]) * i0[k], z1 = (x1 - c1[k]) * i1[k];
-      const T z2 = (x2 - c2[k]) * i2[k], z3 = (x3 - c3[k]) * i3[k];
-      const T phi = T(1) / (T(1) + z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3);
+      const T phi = phi_at(k);
       a0 += phi * w0[k];
       a1 += phi * w1[k];
       a2 += phi * w2[k];
@@ -204,8 +220,8 @@ TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
 #pragma omp simd reduction(+ : a0, a1, a2, j00, j01, j02, j03, j10, j11, j12, j13, j20, j21, \
                                j22, j23)
   for (int64_t k = 0; k < K; ++k) {
-    const T z0 = (x0 - c0[k]) * i0[k], z1 = (x1 - c1[k]) * i1[k];
-    const T z2 = (x2 - c2[k]) * i2[k], z3 = (x3 - c3[k]) * i3[k];
+    const T z0 = x0 * i0[k] - c0[k], z1 = x1 * i1[k] - c1[k];
+    const T z2 = x2 * i2[k] - c2[k], z3 = x3 * i3[k] - c3[k];
     const T phi = T(1) / (T(1) + z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3);
     const T slope = T(-2) * phi * phi;
     const T g0 = slope * z0 * i0[k], g1 = slope * z1 * i1[k];
@@ -342,7 +358,7 @@ ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s, const ffi::NativeT
 
 template <ffi::DataType DT>
 ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                   ffi::Buffer<DT> gamma, ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths,
+                   ffi::Buffer<DT> gamma, ffi::Buffer<DT> scaled_centres, ffi::Buffer<DT> inv_widths,
                    ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
                    int64_t outputs, int64_t centres_per_region, int64_t num_regions,
                    int64_t per_row, double skip_below, ffi::ResultBuffer<DT> out,
@@ -354,13 +370,13 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
   const size_t pairs = rows * static_cast<size_t>(per_row);
   if (xn.element_count() != rows * inputs || regions.element_count() != pairs ||
       gamma.element_count() != pairs ||
-      centres.element_count() != table * inputs || inv_widths.element_count() != table * inputs ||
+      scaled_centres.element_count() != table * inputs || inv_widths.element_count() != table * inputs ||
       weights.element_count() != table * outputs ||
       bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
       out->element_count() != pairs * outputs ||
       (jac != nullptr && (*jac)->element_count() != pairs * outputs * inputs))
     return SizeError("irbfn: buffer sizes do not match the attributes");
-  Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(), centres.untyped_data(),
+  Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(), scaled_centres.untyped_data(),
         inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
         out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
         static_cast<int64_t>(rows), per_row, inputs, outputs, centres_per_region, num_regions};
@@ -369,22 +385,22 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
 
 template <ffi::DataType DT>
 ffi::Error NetValue(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                    ffi::Buffer<DT> gamma, ffi::Buffer<DT> centres, ffi::Buffer<DT> inv_widths,
+                    ffi::Buffer<DT> gamma, ffi::Buffer<DT> scaled_centres, ffi::Buffer<DT> inv_widths,
                     ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
                     int64_t outputs, int64_t centres_per_region, int64_t num_regions,
                     int64_t per_row, double skip_below, ffi::ResultBuffer<DT> out) {
-  return NetImpl<DT>(pool, xn, regions, gamma, centres, inv_widths, weights, bias, inputs,
+  return NetImpl<DT>(pool, xn, regions, gamma, scaled_centres, inv_widths, weights, bias, inputs,
                      outputs, centres_per_region, num_regions, per_row, skip_below, out, nullptr);
 }
 
 template <ffi::DataType DT>
 ffi::Error NetJacobian(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                       ffi::Buffer<DT> gamma, ffi::Buffer<DT> centres,
+                       ffi::Buffer<DT> gamma, ffi::Buffer<DT> scaled_centres,
                        ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
                        ffi::Buffer<DT> bias, int64_t inputs, int64_t outputs,
                        int64_t centres_per_region, int64_t num_regions, int64_t per_row,
                        double skip_below, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac) {
-  return NetImpl<DT>(pool, xn, regions, gamma, centres, inv_widths, weights, bias, inputs,
+  return NetImpl<DT>(pool, xn, regions, gamma, scaled_centres, inv_widths, weights, bias, inputs,
                      outputs, centres_per_region, num_regions, per_row, skip_below, out, &jac);
 }
 
@@ -1015,7 +1031,7 @@ TRAJGEN_CLONES void SigmoidF32(float* a, int64_t count) { SigmoidInPlace<float>(
 TRAJGEN_CLONES void SigmoidF64(double* a, int64_t count) { SigmoidInPlace<double>(a, count); }
 
 template <ffi::DataType DT>
-ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buffer<DT> centres,
+ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buffer<DT> scaled_centres,
                           ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
                           ffi::Buffer<DT> bias, int64_t goal_width, int64_t centres_per_region,
                           double skip_below, ffi::Span<const int64_t> input_columns,
@@ -1060,7 +1076,7 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
   }
   const auto table = static_cast<size_t>(num_regions * centres_per_region);
   const size_t rows = goals.element_count() / static_cast<size_t>(goal_width);
-  if (goals.element_count() != rows * goal_width || centres.element_count() != table * inputs ||
+  if (goals.element_count() != rows * goal_width || scaled_centres.element_count() != table * inputs ||
       inv_widths.element_count() != table * inputs ||
       weights.element_count() != table * outputs ||
       bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
@@ -1121,7 +1137,7 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
         gamma[row * P + p] = g;
       }
     }
-    Net s{xn.data(), regions.data(), gamma.data(), centres.untyped_data(),
+    Net s{xn.data(), regions.data(), gamma.data(), scaled_centres.untyped_data(),
           inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
           pair_out.data(), nullptr, n, P, inputs, outputs, centres_per_region, num_regions};
     // Shared with the pool only from about 2,000 rows on: on the 2-core machine of
@@ -1157,7 +1173,7 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
 
 // The network's tables (`native.NetTables`), after the inputs of both network kernels.
 #define TRAJGEN_NET_TABLES(DT)                        \
-      .Arg<ffi::Buffer<DT>>() /* centres (R, D, K) */ \
+      .Arg<ffi::Buffer<DT>>() /* scaled_centres (R, D, K) */ \
       .Arg<ffi::Buffer<DT>>() /* inv_widths (R, D, K) */ \
       .Arg<ffi::Buffer<DT>>() /* weights (R, O, K) */ \
       .Arg<ffi::Buffer<DT>>() /* bias (R, O) */
@@ -1273,4 +1289,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(TrajgenPlanChecksF64, PlanChecksImpl<ffi::F64>,
                               TRAJGEN_PLAN_CHECKS_BINDING(ffi::F64));
 
 // A C symbol that the Python side reads to check it loaded this file's library.
-extern "C" int trajgen_native_abi() { return 5; }
+extern "C" int trajgen_native_abi() { return 6; }

@@ -244,6 +244,40 @@ def test_submit_before_start_and_after_stop_is_not_ready() -> None:
     asyncio.run(scenario())
 
 
+
+@pytest.mark.timeout(30)
+def test_submit_from_another_event_loop_is_refused() -> None:
+    # The batcher's futures belong to the loop that started it: a request from a loop on another
+    # thread, or from a later loop on the same thread, must fail at once, not hang.
+    device = SpiralDevice()
+    batcher = Batcher(device)
+    started, release = threading.Event(), threading.Event()
+
+    async def serve() -> None:
+        await batcher.start()
+        started.set()
+        await asyncio.get_running_loop().run_in_executor(None, release.wait)
+        await batcher.stop()
+
+    server = threading.Thread(target=asyncio.run, args=(serve(),))
+    server.start()
+    try:
+        assert started.wait(10)
+        with pytest.raises(RuntimeError, match="the event loop that started the Batcher"):
+            asyncio.run(batcher.submit(goals_of(1), "k"))
+    finally:
+        release.set()
+        server.join(10)
+    assert not server.is_alive() and device.calls == []
+
+    later = Batcher(SpiralDevice())
+    with asyncio.Runner() as first:
+        first.run(later.start())  # its loop stays open but no longer runs
+        with pytest.raises(RuntimeError, match="the event loop that started the Batcher"):
+            asyncio.run(later.submit(goals_of(1), "k"))
+        first.run(later.stop())
+
+
 # ---------------------------------------------------------------- batching on rows
 
 

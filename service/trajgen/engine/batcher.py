@@ -70,8 +70,11 @@ def _is_int(value: object) -> bool:
 
 
 def _is_real(value: object) -> bool:
-    if type(value) is float:  # the common case, without the ABC checks below (once per submit)
+    # float and int first, without the ABC checks below (once per submit)
+    if type(value) is float:
         return math.isfinite(value)
+    if type(value) is int:
+        return True
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
@@ -447,6 +450,7 @@ class Batcher:
         self._config = config
         self._state = _State.NEW
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread = 0  # threading.get_ident() of self._loop's thread
         # (Not `_thread`: mypyc's C name for that attribute, `__thread`, is a C keyword.)
         self._device_thread: threading.Thread | None = None
         self._exited: asyncio.Event | None = None
@@ -500,6 +504,7 @@ class Batcher:
         if self._state is not _State.NEW:
             raise RuntimeError("a stopped Batcher cannot be started again")
         self._loop = loop
+        self._loop_thread = threading.get_ident()
         self._exited = asyncio.Event()
         self._drained = asyncio.Event()
         self._device_thread = threading.Thread(target=self._device_loop, name="trajgen-device",
@@ -594,13 +599,17 @@ class Batcher:
             )
         timeout = self._config.default_timeout_s if timeout_s is None else _check_timeout(timeout_s)
         level = _check_priority(priority)
-        loop = asyncio.get_running_loop()
         if self._state is not _State.RUNNING:
             raise NotReady(
                 "the batcher is not started" if self._state is _State.NEW
                 else "the batcher is stopping"
             )
-        if loop is not self._loop:
+        # Whether this runs on the loop that started the batcher, without
+        # asyncio.get_running_loop(): on Python 3.11 that makes a getpid() system call, 7 % of the
+        # event loop's time under 64 callers' 1-goal requests on docs/benchmarks.md's VM. A
+        # thread runs one loop at a time, so self._loop running on its thread is the running loop.
+        loop = self._loop
+        if loop is None or threading.get_ident() != self._loop_thread or not loop.is_running():
             raise RuntimeError("submit must run on the event loop that started the Batcher")
         width = self._key_width.get(key)  # an unhashable key raises here, before queueing
         if width is not None and width != rows_array.shape[1]:

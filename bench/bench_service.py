@@ -15,6 +15,12 @@ is part of the figure.
 Each path's rate is also given as a share of the in-process rate for the same request size and
 callers; the target of the service issue is gRPC 500-goal requests with states at >= 50 %.
 
+"gRPC transport only" is the same client against a second gRPC server (grpc.aio on the same
+event loop kind, in its own process) that answers every Generate with the bytes the planning
+service returned for the same request, without parsing or planning: the cost of carrying the
+response over gRPC on this machine, which no planner can go below. Its share of the in-process
+rate bounds the served one.
+
 Run: `python bench/bench_service.py [--seconds 2] [--sizes 1 500] [--clients 1 16 64]
 [--no-doc]`; prints a markdown table and replaces its section of docs/benchmarks.md.
 """
@@ -23,11 +29,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import datetime as _dt
 import re
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import grpc
@@ -56,6 +64,49 @@ def _goals(n: int) -> np.ndarray:
                      np.zeros(n), np.zeros(n)], axis=1)
 
 
+# A gRPC server that answers Generate with fixed bytes (read from the file in argv[1]) without
+# parsing the request; it prints its port, then serves until terminated.
+TRANSPORT_ONLY_SERVER = r"""
+import sys
+import grpc
+from trajgen.engine import loops
+
+RESPONSE = open(sys.argv[1], "rb").read()
+
+
+async def generate(request, context):
+    return RESPONSE
+
+
+async def main():
+    server = grpc.aio.server()
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
+        "trajgen.v1.TrajectoryService", {"Generate": grpc.unary_unary_rpc_method_handler(generate)}),))
+    port = server.add_insecure_port("127.0.0.1:0")
+    await server.start()
+    print(port, flush=True)
+    await server.wait_for_termination()
+
+
+loops.run(main())
+"""
+
+
+@contextlib.contextmanager
+def transport_only_server(response: bytes):
+    """The port of a TRANSPORT_ONLY_SERVER subprocess answering `response`, while in the block."""
+    with tempfile.NamedTemporaryFile(suffix=".bin") as file:
+        file.write(response)
+        file.flush()
+        server = subprocess.Popen([sys.executable, "-c", TRANSPORT_ONLY_SERVER, file.name],
+                                  stdout=subprocess.PIPE, text=True)
+        try:
+            yield int(server.stdout.readline())
+        finally:
+            server.terminate()
+            server.wait(30)
+
+
 class Rejected(Exception):
     """The service answered 429 / RESOURCE_EXHAUSTED (overloaded): counted, not timed."""
 
@@ -80,6 +131,16 @@ async def _drive(call, clients: int, seconds: float) -> tuple[list[float], int]:
 
     await asyncio.gather(*(worker() for _ in range(clients)))
     return latencies, rejected
+
+
+async def _cells(name: str, size: int, call, client_counts, seconds: float) -> list[dict]:
+    """One path's figures at each client count (after 0.2 s that warms the connections)."""
+    cells = []
+    for clients in client_counts:
+        await _drive(call, clients, 0.2)
+        cells.append(_figures(name, size, clients, await _drive(call, clients, seconds), seconds))
+        print(cells[-1], file=sys.stderr)
+    return cells
 
 
 def _figures(name, size, clients, answered, seconds) -> dict:
@@ -143,11 +204,21 @@ async def _bench(url: str, target: str, seconds: float, sizes, client_counts) ->
 
             for name, call in (("in-process", local), ("gRPC", rpc), ("gRPC float32 bytes", rpc_bytes),
                                ("REST", rest)):
-                for clients in client_counts:
-                    await _drive(call, clients, 0.2)  # warm the connections
-                    rows.append(_figures(name, size, clients,
-                                         await _drive(call, clients, seconds), seconds))
-                    print(rows[-1], file=sys.stderr)
+                rows += await _cells(name, size, call, client_counts, seconds)
+            # the same client and answer bytes, from a server that does nothing else
+            answer = await channel.unary_unary("/trajgen.v1.TrajectoryService/Generate")(
+                as_bytes.SerializeToString(), timeout=30)
+            with transport_only_server(answer) as port:
+                async with grpc.aio.insecure_channel(f"127.0.0.1:{port}", options=[
+                        ("grpc.max_receive_message_length", limit)]) as bare:
+                    bare_stub = pb_grpc.TrajectoryServiceStub(bare)
+
+                    async def transport_only():
+                        response = await bare_stub.Generate(as_bytes, timeout=30)
+                        np.frombuffer(response.states_float32_le, "<f4")
+
+                    rows += await _cells("gRPC transport only", size, transport_only,
+                                         client_counts, seconds)
     await engine.stop()
     return rows
 
@@ -185,6 +256,13 @@ def _report(rows: list[dict], seconds: float, started: str, took: float) -> str:
             lines += ["", f"gRPC 500-goal requests with {states}: {low:.0%}-{high:.0%} of the "
                       f"in-process rate over the client counts; target >= {TARGET_SHARE:.0%} at "
                       f"every client count: **{verdict}**."]
+    floor = shares("gRPC transport only")
+    if floor:
+        lines += ["", f"The transport alone (\"gRPC transport only\": the same 500-goal answer "
+                  "bytes from a server that neither parses nor plans) runs at "
+                  f"{min(floor):.0%}-{max(floor):.0%} of the in-process rate over the client "
+                  "counts: no planner behind this client and gRPC can go above that share on "
+                  "this machine."]
     return "\n".join(lines) + "\n"
 
 

@@ -27,14 +27,13 @@ def _varint(value: int) -> bytes:
 
 
 class _Row:
-    """Fills one buffer: `prefix`, then `(n, L)` uint8 rows, column block by column block, with the
-    wire bytes of n messages of the same length (each a column of per-message values between
-    constant bytes)."""
+    """Fills one buffer of `(n, L)` uint8 rows, column block by column block, with the wire bytes
+    of n messages of the same length (each a column of per-message values between constant
+    bytes)."""
 
-    def __init__(self, n: int, length: int, prefix: bytes = b"") -> None:
-        self.whole = np.empty(len(prefix) + n * length, np.uint8)
-        self.whole[:len(prefix)] = np.frombuffer(prefix, np.uint8)
-        self.buffer = self.whole[len(prefix):].reshape(n, length)
+    def __init__(self, n: int, length: int) -> None:
+        self.whole = np.empty(n * length, np.uint8)
+        self.buffer = self.whole.reshape(n, length)
         self.at = 0
 
     def constant(self, data: bytes) -> None:
@@ -66,14 +65,16 @@ def _tag(field: int, length: int) -> bytes:
     return bytes([(field << 3) | 2]) + _varint(length)
 
 
-def _trajectories_wire(plan: Any, with_states: bool, prefix: bytes = b"") -> bytes:
+def _trajectories_wire(plan: Any, with_states: bool) -> np.ndarray:
     """GenerateResponse.trajectories (field 2) of a plain plan as wire bytes, built with numpy.
 
     The message-by-message encoder costs about 10 us per trajectory in Python, as much as
     planning it; every Trajectory of a plan without Jacobians or a profile has the same length
-    (S fixed per request), so its bytes are columns of one `(n, L)` array, written in place
-    after `prefix`. Parsed, they are the same message `encode_plan`'s generic path builds
-    (tests/transports check it).
+    (S fixed per request), so its bytes are columns of one `(n, L)` array. Parsed, they are the
+    same message `encode_plan`'s generic path builds (tests/transports check it).
+
+    Returns:
+      the bytes as a flat uint8 array (not copied into a bytes object: `serialize_plan` joins it).
     """
     n = plan.params.shape[0]
     samples = plan.states.shape[1] if with_states else 0
@@ -83,7 +84,7 @@ def _trajectories_wire(plan: Any, with_states: bool, prefix: bytes = b"") -> byt
     if with_states:
         body += len(_tag(2, states_body)) + states_body
     head = _tag(2, body)
-    row = _Row(n, len(head) + body, prefix)
+    row = _Row(n, len(head) + body)
     row.constant(head)
     row.constant(_tag(1, 25))
     row.fixed32_fields(plan.params)
@@ -99,7 +100,7 @@ def _trajectories_wire(plan: Any, with_states: bool, prefix: bytes = b"") -> byt
         row.constant(bytes([field << 3]))
         row.column(flags[:, i:i + 1])
     assert row.at == row.buffer.shape[1]
-    return row.whole.tobytes()
+    return row.whole
 
 
 def _response_head(plan: Any, timing: Any, model: dict[str, str], request_id: int,
@@ -122,17 +123,28 @@ def _is_plain(plan: Any) -> bool:
     return plan.jacobian_params is None and plan.controls is None
 
 
+# GenerateResponse.states_float32_le, which serialize_plan writes itself.
+_STATES_BYTES_FIELD = pb.GenerateResponse.DESCRIPTOR.fields_by_name["states_float32_le"].number
+
+
 def serialize_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, *,
                    states_bytes: bool = False) -> bytes:
     """`encode_plan(...).SerializeToString()`, without building the trajectory messages for a
-    plain plan: the head's bytes followed by `_trajectories_wire` (protobuf merges concatenated
-    messages, so this parses to the same message; the field order differs)."""
+    plain plan: the head's bytes, with `states_bytes` the states field, then
+    `_trajectories_wire` (protobuf merges concatenated fields, so this parses to the same
+    message; the field order differs). The states go into the result in one copy: with 500
+    goals and 100 states they are 1 MB, and through a message field and its serialization they
+    were copied five times, more than a third of the server's event loop time per request."""
     if not _is_plain(plan):
         return encode_plan(plan, timing, model, request_id, states_bytes=states_bytes,
                            generic=True).SerializeToString()
-    head = _response_head(plan, timing, model, request_id, states_bytes)
-    with_states = head.num_samples > 0 and not states_bytes
-    return _trajectories_wire(plan, with_states, prefix=head.SerializeToString())
+    head = _response_head(plan, timing, model, request_id, states_bytes=False)
+    parts: list[Any] = [head.SerializeToString()]
+    if states_bytes and head.num_samples:
+        states = np.ascontiguousarray(plan.states, "<f4")
+        parts += [_tag(_STATES_BYTES_FIELD, states.nbytes), states.reshape(-1).view(np.uint8)]
+    parts.append(_trajectories_wire(plan, with_states=head.num_samples > 0 and not states_bytes))
+    return b"".join(parts)
 
 
 def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, *,
@@ -150,7 +162,7 @@ def encode_plan(plan: Any, timing: Any, model: dict[str, str], request_id: int, 
     with_jacobians = plan.jacobian_params is not None
     with_profile = plan.controls is not None
     if not generic and _is_plain(plan):
-        response.MergeFromString(_trajectories_wire(plan, has_states))
+        response.MergeFromString(_trajectories_wire(plan, has_states).tobytes())
         return response
     states = plan.states.transpose(0, 2, 1).tolist() if has_states else None
     params, errors = plan.params.tolist(), plan.endpoint_error.tolist()

@@ -7,7 +7,9 @@ way on both transports ("goals[3].theta", "vehicle.wheelbase").
 
 from __future__ import annotations
 
+import itertools
 import math
+import operator
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -91,12 +93,17 @@ class _Goals(BaseModel):
 
     def goal_array(self) -> np.ndarray:
         """`(n, 5)` float32 rows (x, y, theta, kappa0, kappa_f)."""
-        return np.array(_goal_tuples(self.goals), np.float32)
+        return _goal_values(self.goals).astype(np.float32)
 
 
-def _goal_tuples(goals: Any) -> list[tuple[float, ...]]:
-    """(x, y, theta, kappa0, kappa_f) of each object with Goal's attributes."""
-    return [(g.x, g.y, g.theta, g.kappa0, g.kappa_f) for g in goals]
+_GOAL_FIELDS = operator.attrgetter("x", "y", "theta", "kappa0", "kappa_f")
+
+
+def _goal_values(goals: list[Any]) -> np.ndarray:
+    """`(n, 5)` float64 (x, y, theta, kappa0, kappa_f) of objects with Goal's float attributes
+    (one flat iterator into numpy: a list of tuples costs numpy a third more to take apart)."""
+    flat = itertools.chain.from_iterable(map(_GOAL_FIELDS, goals))
+    return np.fromiter(flat, np.float64, 5 * len(goals)).reshape(-1, 5)
 
 
 # Goal's bounds in the order of goal_array's columns, for goal_rows.
@@ -113,7 +120,7 @@ def goal_rows(goals: Any) -> np.ndarray:
       `(n, 5)` float32.
     """
     goals = list(goals)
-    rows = np.array(_goal_tuples(goals), np.float64)
+    rows = _goal_values(goals)
     if (1 <= len(goals) <= limits.MAX_GOALS_PER_REQUEST
             and np.all(np.abs(rows) <= _GOAL_HIGH)):  # NaN and inf fail
         return rows.astype(np.float32)

@@ -174,25 +174,20 @@ TRAJGEN_INLINE void NetPair43(const Net& s, int64_t pair, int64_t r) {
     // 0 (`native.net_tables`): 6 blocks of 16 lanes, then 8 centres in lanes 0-7, which adds
     // what 8 more zero-weight centres in lanes 8-15 would (exactly 0).
     T l0[kNetLanes] = {}, l1[kNetLanes] = {}, l2[kNetLanes] = {};
+    // Centres k0 .. k0 + lanes into lanes 0 .. lanes (a count known when compiled: vectorised).
+    const auto add_block = [&](int64_t k0, auto lanes) __attribute__((always_inline)) {
+#pragma omp simd
+      for (int l = 0; l < decltype(lanes)::value; ++l) {
+        const T phi = phi_at(k0 + l);
+        l0[l] += phi * w0[k0 + l];
+        l1[l] += phi * w1[k0 + l];
+        l2[l] += phi * w2[k0 + l];
+      }
+    };
     int64_t k0 = 0;
-    for (; k0 + kNetLanes <= K; k0 += kNetLanes) {
-#pragma omp simd
-      for (int l = 0; l < kNetLanes; ++l) {
-        const T phi = phi_at(k0 + l);
-        l0[l] += phi * w0[k0 + l];
-        l1[l] += phi * w1[k0 + l];
-        l2[l] += phi * w2[k0 + l];
-      }
-    }
-    if (k0 < K) {
-#pragma omp simd
-      for (int l = 0; l < kCentreBlock; ++l) {
-        const T phi = phi_at(k0 + l);
-        l0[l] += phi * w0[k0 + l];
-        l1[l] += phi * w1[k0 + l];
-        l2[l] += phi * w2[k0 + l];
-      }
-    }
+    for (; k0 + kNetLanes <= K; k0 += kNetLanes)
+      add_block(k0, std::integral_constant<int, kNetLanes>{});
+    if (k0 < K) add_block(k0, std::integral_constant<int, kCentreBlock>{});
     out[0] = b[0] + SumLanes<T>(l0);
     out[1] = b[1] + SumLanes<T>(l1);
     out[2] = b[2] + SumLanes<T>(l2);
@@ -358,7 +353,8 @@ ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s, const ffi::NativeT
 
 template <ffi::DataType DT>
 ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                   ffi::Buffer<DT> gamma, ffi::Buffer<DT> scaled_centres, ffi::Buffer<DT> inv_widths,
+                   ffi::Buffer<DT> gamma, ffi::Buffer<DT> scaled_centres,
+                   ffi::Buffer<DT> inv_widths,
                    ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
                    int64_t outputs, int64_t centres_per_region, int64_t num_regions,
                    int64_t per_row, double skip_below, ffi::ResultBuffer<DT> out,
@@ -370,13 +366,15 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
   const size_t pairs = rows * static_cast<size_t>(per_row);
   if (xn.element_count() != rows * inputs || regions.element_count() != pairs ||
       gamma.element_count() != pairs ||
-      scaled_centres.element_count() != table * inputs || inv_widths.element_count() != table * inputs ||
+      scaled_centres.element_count() != table * inputs ||
+      inv_widths.element_count() != table * inputs ||
       weights.element_count() != table * outputs ||
       bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
       out->element_count() != pairs * outputs ||
       (jac != nullptr && (*jac)->element_count() != pairs * outputs * inputs))
     return SizeError("irbfn: buffer sizes do not match the attributes");
-  Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(), scaled_centres.untyped_data(),
+  Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(),
+        scaled_centres.untyped_data(),
         inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
         out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
         static_cast<int64_t>(rows), per_row, inputs, outputs, centres_per_region, num_regions};
@@ -385,7 +383,8 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
 
 template <ffi::DataType DT>
 ffi::Error NetValue(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S32> regions,
-                    ffi::Buffer<DT> gamma, ffi::Buffer<DT> scaled_centres, ffi::Buffer<DT> inv_widths,
+                    ffi::Buffer<DT> gamma, ffi::Buffer<DT> scaled_centres,
+                    ffi::Buffer<DT> inv_widths,
                     ffi::Buffer<DT> weights, ffi::Buffer<DT> bias, int64_t inputs,
                     int64_t outputs, int64_t centres_per_region, int64_t num_regions,
                     int64_t per_row, double skip_below, ffi::ResultBuffer<DT> out) {
@@ -1031,7 +1030,8 @@ TRAJGEN_CLONES void SigmoidF32(float* a, int64_t count) { SigmoidInPlace<float>(
 TRAJGEN_CLONES void SigmoidF64(double* a, int64_t count) { SigmoidInPlace<double>(a, count); }
 
 template <ffi::DataType DT>
-ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buffer<DT> scaled_centres,
+ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals,
+                          ffi::Buffer<DT> scaled_centres,
                           ffi::Buffer<DT> inv_widths, ffi::Buffer<DT> weights,
                           ffi::Buffer<DT> bias, int64_t goal_width, int64_t centres_per_region,
                           double skip_below, ffi::Span<const int64_t> input_columns,
@@ -1076,7 +1076,8 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals, ffi::Buff
   }
   const auto table = static_cast<size_t>(num_regions * centres_per_region);
   const size_t rows = goals.element_count() / static_cast<size_t>(goal_width);
-  if (goals.element_count() != rows * goal_width || scaled_centres.element_count() != table * inputs ||
+  if (goals.element_count() != rows * goal_width ||
+      scaled_centres.element_count() != table * inputs ||
       inv_widths.element_count() != table * inputs ||
       weights.element_count() != table * outputs ||
       bias.element_count() != static_cast<size_t>(num_regions * outputs) ||

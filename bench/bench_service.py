@@ -80,8 +80,9 @@ async def generate(request, context):
 
 async def main():
     server = grpc.aio.server()
+    handler = grpc.unary_unary_rpc_method_handler(generate)
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
-        "trajgen.v1.TrajectoryService", {"Generate": grpc.unary_unary_rpc_method_handler(generate)}),))
+        "trajgen.v1.TrajectoryService", {"Generate": handler}),))
     port = server.add_insecure_port("127.0.0.1:0")
     await server.start()
     print(port, flush=True)

@@ -605,9 +605,10 @@ class Batcher:
                 else "the batcher is stopping"
             )
         # Whether this runs on the loop that started the batcher, without
-        # asyncio.get_running_loop(): on Python 3.11 that makes a getpid() system call, 7 % of the
-        # event loop's time under 64 callers' 1-goal requests on docs/benchmarks.md's VM. A
-        # thread runs one loop at a time, so self._loop running on its thread is the running loop.
+        # asyncio.get_running_loop(): on Python 3.11 that makes a getpid() system call (653 ns
+        # against 76 ns for this check on docs/benchmarks.md's family 25 VM, about 3 % of a 1-goal
+        # request's time on the event loop). A thread runs one loop at a time, so self._loop
+        # running on its thread is the running loop.
         loop = self._loop
         if loop is None or threading.get_ident() != self._loop_thread or not loop.is_running():
             raise RuntimeError("submit must run on the event loop that started the Batcher")

@@ -134,7 +134,7 @@ def serialize_plan(plan: Any, timing: Any, model: dict[str, str], request_id: in
     `_trajectories_wire` (protobuf merges concatenated fields, so this parses to the same
     message; the field order differs). The states go into the result in one copy: with 500
     goals and 100 states they are 1 MB, and through a message field and its serialization they
-    were copied five times, more than a third of the server's event loop time per request."""
+    were copied five times: a sixth of the server's event loop time per request (perf)."""
     if not _is_plain(plan):
         return encode_plan(plan, timing, model, request_id, states_bytes=states_bytes,
                            generic=True).SerializeToString()

@@ -101,7 +101,7 @@ _GOAL_FIELDS = operator.attrgetter("x", "y", "theta", "kappa0", "kappa_f")
 
 def _goal_values(goals: list[Any]) -> np.ndarray:
     """`(n, 5)` float64 (x, y, theta, kappa0, kappa_f) of objects with Goal's float attributes
-    (one flat iterator into numpy: a list of tuples costs numpy a third more to take apart)."""
+    (one flat iterator into numpy: a list of tuples costs numpy about 30 % more to take apart)."""
     flat = itertools.chain.from_iterable(map(_GOAL_FIELDS, goals))
     return np.fromiter(flat, np.float64, 5 * len(goals)).reshape(-1, 5)
 

@@ -5,8 +5,9 @@ settings, bundled model); this process is the client: C concurrent asyncio calle
 each sending requests back to back for a fixed time, for 1-goal and 500-goal requests with 100
 states per trajectory. REST uses one httpx.AsyncClient (JSON, decoded with orjson: 13 ms for a
 500-goal response, where the standard library's json takes 28 ms); gRPC one grpc.aio channel with
-the generated stub, with states packed per trajectory and as one float32 bytes field
-(states_encoding FLOAT32_LE). The in-process figure is `Engine.generate` in this process with the
+the generated stub, with goal messages and states packed per trajectory ("gRPC"), and with the
+goals as one float64 bytes field (goals_float64_le) and the states as one float32 bytes field
+(states_encoding FLOAT32_LE: "gRPC packed bytes"). The in-process figure is `Engine.generate` in this process with the
 same batcher settings, callers and goals. This process runs on the event loop `trajgen serve` uses
 by default (`trajgen.engine.loops`: uvloop where installed). Reported: requests/s, goals/s, p50
 and p99 latency (ms). Client and server share the machine: on a 2-core box the client's own cost
@@ -175,7 +176,7 @@ async def _bench(url: str, target: str, seconds: float, sizes, client_counts) ->
             goals = _goals(size)
             body = {"goals": [dict(zip(("x", "y", "theta"), map(float, g[:3]))) for g in goals]}
             message = pb.GenerateRequest(goals=[pb.Goal(x=g[0], y=g[1], theta=g[2]) for g in goals])
-            as_bytes = pb.GenerateRequest(goals=message.goals,
+            as_bytes = pb.GenerateRequest(goals_float64_le=np.asarray(goals, "<f8").tobytes(),
                                           states_encoding=pb.STATES_ENCODING_FLOAT32_LE)
 
             async def rest():
@@ -203,7 +204,7 @@ async def _bench(url: str, target: str, seconds: float, sizes, client_counts) ->
             async def local():
                 await engine.generate(goals, Variant(), timeout_s=30)
 
-            for name, call in (("in-process", local), ("gRPC", rpc), ("gRPC float32 bytes", rpc_bytes),
+            for name, call in (("in-process", local), ("gRPC", rpc), ("gRPC packed bytes", rpc_bytes),
                                ("REST", rest)):
                 rows += await _cells(name, size, call, client_counts, seconds)
             # the same client and answer bytes, from a server that does nothing else
@@ -248,7 +249,7 @@ def _report(rows: list[dict], seconds: float, started: str, took: float) -> str:
         return [r["rate"] / local[(r["size"], r["clients"])] for r in rows
                 if r["size"] == 500 and r["path"] == path]
 
-    for path, states in (("gRPC float32 bytes", "float32 bytes states"),
+    for path, states in (("gRPC packed bytes", "packed goals and float32 bytes states"),
                          ("gRPC", "packed states (per trajectory)")):
         found = shares(path)
         if found:

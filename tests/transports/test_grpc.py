@@ -106,6 +106,19 @@ def test_states_as_float32_bytes(service, planner):
     assert bad.code() == grpc.StatusCode.INVALID_ARGUMENT and "states_encoding" in bad.details()
 
 
+def test_packed_goals_give_the_same_answer_as_goal_messages(service):
+    # the same float64 values either way (the message goals are doubles too)
+    packed = GOALS.astype("<f8").tobytes()
+    for encoding in (pb.STATES_ENCODING_UNSPECIFIED, pb.STATES_ENCODING_FLOAT32_LE):
+        by_message = _unary(service, pb.GenerateRequest(goals=_goals(), num_samples=8,
+                                                        states_encoding=encoding))
+        by_bytes = _unary(service, pb.GenerateRequest(goals_float64_le=packed, num_samples=8,
+                                                      states_encoding=encoding))
+        by_message.ClearField("timing")
+        by_bytes.ClearField("timing")
+        assert by_bytes == by_message and len(by_bytes.trajectories) == len(GOALS)
+
+
 def test_zero_samples_and_default_samples(service):
     none = _unary(service, pb.GenerateRequest(goals=_goals(GOALS[:1]), num_samples=0))
     assert not none.trajectories[0].HasField("states")
@@ -145,6 +158,19 @@ BAD = [
         wheelbase_m=0, max_steering_angle_rad=0.4)), "vehicle.wheelbase"),
     ("priority", pb.GenerateRequest(goals=[pb.Goal(**GOOD)], priority=9), "priority"),
     ("timeout", pb.GenerateRequest(goals=[pb.Goal(**GOOD)], timeout_ms=-5), "timeout_ms"),
+    ("packed, not whole goals", pb.GenerateRequest(goals_float64_le=bytes(44)),
+     "goals_float64_le"),
+    ("packed and messages", pb.GenerateRequest(goals=[pb.Goal(**GOOD)],
+                                               goals_float64_le=np.zeros(5).tobytes()),
+     "goals_float64_le"),
+    ("packed, too many goals", pb.GenerateRequest(
+        goals_float64_le=np.tile([5.0, 1.0, 0.2, 0, 0], 4097).astype("<f8").tobytes()),
+     "goals_float64_le"),
+    ("packed NaN", pb.GenerateRequest(
+        goals_float64_le=np.array([[5, 1, 0.2, 0, 0], [5, 1, np.nan, 0, 0]], "<f8").tobytes()),
+     "goals[1].theta"),
+    ("packed bounds", pb.GenerateRequest(
+        goals_float64_le=np.array([[5, 1, 0.2, 0, 50]], "<f8").tobytes()), "goals[0].kappa_f"),
 ]
 
 

@@ -302,7 +302,13 @@ class TrajectoryServicer(pb_grpc.TrajectoryServiceServicer):
         if request.states_encoding not in pb.StatesEncoding.values():
             raise InvalidRequest(f"unknown states_encoding {request.states_encoding}",
                                  field="states_encoding")
-        goals = schema.goal_rows(request.goals)
+        if request.goals_float64_le:
+            if len(request.goals):
+                raise InvalidRequest("give goals or goals_float64_le, not both",
+                                     field="goals_float64_le")
+            goals = schema.packed_goal_rows(request.goals_float64_le)
+        else:
+            goals = schema.goal_rows(request.goals)
         body = schema.validate(schema.GenerateOptions, generate_options_dict(request, context))
         plan, timing = await self.engine.generate(goals, body.variant(),
                                                   timeout_s=body.timeout_s,

@@ -127,6 +127,37 @@ def goal_rows(goals: Any) -> np.ndarray:
     return validate(_Goals, {"goals": goals}, from_attributes=True).goal_array()
 
 
+
+# Bytes of one packed goal (`goals_float64_le`): five little-endian float64 values.
+PACKED_GOAL_BYTES = 8 * len(limits.GOAL_COLUMNS)
+
+
+def packed_goal_rows(data: bytes) -> np.ndarray:
+    """`goal_rows` for gRPC's packed goals: `(n, 5)` little-endian float64 rows, checked in bulk.
+
+    Raises:
+      InvalidRequest: a length that is not whole rows, no rows or more than the limit (field
+        goals_float64_le), or a value that is not finite or outside Goal's bounds (field
+        goals[i].column, as for the message goals).
+    Returns:
+      `(n, 5)` float32.
+    """
+    if len(data) % PACKED_GOAL_BYTES:
+        raise InvalidRequest(f"goals_float64_le has {len(data)} bytes, not whole goals of "
+                             f"{PACKED_GOAL_BYTES} (5 float64 each)", field="goals_float64_le")
+    rows = np.frombuffer(data, "<f8").reshape(-1, len(limits.GOAL_COLUMNS))
+    if not 1 <= len(rows) <= limits.MAX_GOALS_PER_REQUEST:
+        raise InvalidRequest(f"goals_float64_le holds {len(rows)} goals; 1 to "
+                             f"{limits.MAX_GOALS_PER_REQUEST} are allowed",
+                             field="goals_float64_le")
+    bad = ~(np.abs(rows) <= _GOAL_HIGH)  # NaN and inf are bad
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise InvalidRequest(
+            f"goals[{row}].{limits.GOAL_COLUMNS[col]} is {rows[row, col]}; it must be finite and "
+            f"within +-{_GOAL_HIGH[col]:g}", field=f"goals[{row}].{limits.GOAL_COLUMNS[col]}")
+    return rows.astype(np.float32)
+
 class _Settings(BaseModel):
     model_config = _STRICT
     refine_steps: int = Field(0, ge=0, le=limits.MAX_REFINE_STEPS,

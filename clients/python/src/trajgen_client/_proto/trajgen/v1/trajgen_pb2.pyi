@@ -100,7 +100,7 @@ class SpeedProfile(_message.Message):
     def __init__(self, kind: _Optional[_Union[SpeedProfileKind, str]] = ..., v0_mps: _Optional[float] = ..., vf_mps: _Optional[float] = ..., a_max_mps2: _Optional[float] = ..., v_max_mps: _Optional[float] = ...) -> None: ...
 
 class GenerateRequest(_message.Message):
-    __slots__ = ("goals", "num_samples", "jacobians", "refine_steps", "vehicle", "timeout_ms", "priority", "request_id", "states_encoding", "speed_profile")
+    __slots__ = ("goals", "num_samples", "jacobians", "refine_steps", "vehicle", "timeout_ms", "priority", "request_id", "states_encoding", "speed_profile", "goals_float64_le")
     GOALS_FIELD_NUMBER: _ClassVar[int]
     NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     JACOBIANS_FIELD_NUMBER: _ClassVar[int]
@@ -111,6 +111,7 @@ class GenerateRequest(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     STATES_ENCODING_FIELD_NUMBER: _ClassVar[int]
     SPEED_PROFILE_FIELD_NUMBER: _ClassVar[int]
+    GOALS_FLOAT64_LE_FIELD_NUMBER: _ClassVar[int]
     goals: _containers.RepeatedCompositeFieldContainer[Goal]
     num_samples: int
     jacobians: bool
@@ -121,7 +122,8 @@ class GenerateRequest(_message.Message):
     request_id: int
     states_encoding: StatesEncoding
     speed_profile: SpeedProfile
-    def __init__(self, goals: _Optional[_Iterable[_Union[Goal, _Mapping]]] = ..., num_samples: _Optional[int] = ..., jacobians: _Optional[bool] = ..., refine_steps: _Optional[int] = ..., vehicle: _Optional[_Union[Vehicle, _Mapping]] = ..., timeout_ms: _Optional[float] = ..., priority: _Optional[_Union[Priority, str]] = ..., request_id: _Optional[int] = ..., states_encoding: _Optional[_Union[StatesEncoding, str]] = ..., speed_profile: _Optional[_Union[SpeedProfile, _Mapping]] = ...) -> None: ...
+    goals_float64_le: bytes
+    def __init__(self, goals: _Optional[_Iterable[_Union[Goal, _Mapping]]] = ..., num_samples: _Optional[int] = ..., jacobians: _Optional[bool] = ..., refine_steps: _Optional[int] = ..., vehicle: _Optional[_Union[Vehicle, _Mapping]] = ..., timeout_ms: _Optional[float] = ..., priority: _Optional[_Union[Priority, str]] = ..., request_id: _Optional[int] = ..., states_encoding: _Optional[_Union[StatesEncoding, str]] = ..., speed_profile: _Optional[_Union[SpeedProfile, _Mapping]] = ..., goals_float64_le: _Optional[bytes] = ...) -> None: ...
 
 class Params(_message.Message):
     __slots__ = ("kappa0", "kappa1", "kappa2", "kappa3", "arc_length_m")

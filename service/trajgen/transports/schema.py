@@ -110,6 +110,12 @@ def _goal_values(goals: list[Any]) -> np.ndarray:
 _GOAL_HIGH = np.array([_XY, _XY, _TH, _K, _K])
 
 
+def _within_bounds(rows: np.ndarray) -> bool:
+    """1 to the limit of goal rows `(n, 5)`, every value finite and within Goal's bounds."""
+    return (1 <= len(rows) <= limits.MAX_GOALS_PER_REQUEST
+            and bool(np.all(np.abs(rows) <= _GOAL_HIGH)))  # NaN and inf fail
+
+
 def goal_rows(goals: Any) -> np.ndarray:
     """`_Goals(goals=goals).goal_array()` for objects with Goal's attributes (gRPC's Goal
     messages, whose fields are always floats), checked in bulk with numpy: 0.21 ms for 500
@@ -121,11 +127,9 @@ def goal_rows(goals: Any) -> np.ndarray:
     """
     goals = list(goals)
     rows = _goal_values(goals)
-    if (1 <= len(goals) <= limits.MAX_GOALS_PER_REQUEST
-            and np.all(np.abs(rows) <= _GOAL_HIGH)):  # NaN and inf fail
+    if _within_bounds(rows):
         return rows.astype(np.float32)
     return validate(_Goals, {"goals": goals}, from_attributes=True).goal_array()
-
 
 
 # Bytes of one packed goal (`goals_float64_le`): five little-endian float64 values.
@@ -133,11 +137,12 @@ PACKED_GOAL_BYTES = 8 * len(limits.GOAL_COLUMNS)
 
 
 def packed_goal_rows(data: bytes) -> np.ndarray:
-    """`goal_rows` for gRPC's packed goals: `(n, 5)` little-endian float64 rows, checked in bulk.
+    """`goal_rows` for gRPC's packed goals: `(n, 5)` little-endian float64 rows, checked in bulk;
+    when a goal fails, pydantic validates them as `goal_rows` does, with the same errors.
 
     Raises:
-      InvalidRequest: a length that is not whole rows, no rows or more than the limit (field
-        goals_float64_le), or a value that is not finite or outside Goal's bounds (field
+      InvalidRequest: a length that is not whole rows, or no rows or more than the limit (field
+        goals_float64_le); a value that is not finite or outside Goal's bounds (field
         goals[i].column, as for the message goals).
     Returns:
       `(n, 5)` float32.
@@ -150,13 +155,11 @@ def packed_goal_rows(data: bytes) -> np.ndarray:
         raise InvalidRequest(f"goals_float64_le holds {len(rows)} goals; 1 to "
                              f"{limits.MAX_GOALS_PER_REQUEST} are allowed",
                              field="goals_float64_le")
-    bad = ~(np.abs(rows) <= _GOAL_HIGH)  # NaN and inf are bad
-    if bad.any():
-        row, col = np.argwhere(bad)[0]
-        raise InvalidRequest(
-            f"goals[{row}].{limits.GOAL_COLUMNS[col]} is {rows[row, col]}; it must be finite and "
-            f"within +-{_GOAL_HIGH[col]:g}", field=f"goals[{row}].{limits.GOAL_COLUMNS[col]}")
-    return rows.astype(np.float32)
+    if _within_bounds(rows):
+        return rows.astype(np.float32)
+    goals = [dict(zip(limits.GOAL_COLUMNS, row)) for row in rows.tolist()]
+    return validate(_Goals, {"goals": goals}).goal_array()
+
 
 class _Settings(BaseModel):
     model_config = _STRICT

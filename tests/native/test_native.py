@@ -284,6 +284,11 @@ def test_plan_checks_kernel_equals_the_jax_checks(dtype):
         np.testing.assert_array_equal(feasible, want_feasible)
         np.testing.assert_array_equal(converged, jnp.max(want_error, axis=1) <= SERVING_TOLERANCE)
         assert 0 < int(feasible.sum()) < 400 and not feasible[40:44].any() and converged[50]
+        # a count of rows that is not a whole number of the kernel's blocks, the non-finite and
+        # non-positive rows in the last, part-filled block
+        _, _, part, _ = jax.jit(
+            lambda p, g: native.plan_checks(p, g, limit, 7, SERVING_TOLERANCE))(p[:45], g[:45])
+        np.testing.assert_array_equal(part, want_feasible[:45])
 
 
 GOALS = np.array([

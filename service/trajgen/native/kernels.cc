@@ -830,20 +830,17 @@ ffi::Error SpiralChained(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buff
 // sf > 0, every param finite and spiral.max_abs_curvature(params) <= limit, the latter with the
 // same candidates (the ends, and the real roots of kappa' in [0, 1]) and the same arithmetic.
 
+// Whether spiral.max_abs_curvature of one trajectory is <= bound; basis: CURVATURE_BASIS (4 x 4,
+// row-major). The max over the candidates is a conjunction of comparisons, false where one is
+// NaN as the max's comparison is, and every branch is a select: the loop over rows vectorises.
 template <typename T>
-TRAJGEN_INLINE T NanMax(T a, T b) { return (a != a || b != b) ? (a + b) : (a > b ? a : b); }
-
-// spiral.max_abs_curvature of one trajectory; basis: CURVATURE_BASIS (4 x 4, row-major).
-template <typename T>
-TRAJGEN_INLINE T MaxAbsCurvature(const T* p, const double* basis) {
-  T alpha[4];
-  for (int j = 0; j < 4; ++j) {
-    T acc = p[0] * T(basis[j]);
-    for (int i = 1; i < 4; ++i) acc = acc + p[i] * T(basis[i * 4 + j]);
-    alpha[j] = acc;
-  }
+TRAJGEN_INLINE bool CurvatureWithin(T k0, T k1, T k2, T k3, const T* basis, T bound) {
+  const auto alpha = [&](int j) __attribute__((always_inline)) {
+    return k0 * basis[j] + k1 * basis[4 + j] + k2 * basis[8 + j] + k3 * basis[12 + j];
+  };
+  const T a0 = alpha(0), a1 = alpha(1), a2 = alpha(2), a3 = alpha(3);
   const T tiny = T(1e-12);
-  const T qa = T(3) * alpha[3], qb = T(2) * alpha[2], qc = alpha[1];
+  const T qa = T(3) * a3, qb = T(2) * a2, qc = a1;
   const T disc = qb * qb - T(4) * qa * qc;
   const bool has_real = disc >= T(0);
   const T root = std::sqrt(has_real ? disc : T(0));
@@ -851,19 +848,71 @@ TRAJGEN_INLINE T MaxAbsCurvature(const T* p, const double* basis) {
   const bool ok1 = std::abs(qa) > tiny, ok2 = std::abs(q) > tiny, ok_lin = std::abs(qb) > tiny;
   const T u1 = q / (ok1 ? qa : T(1)), u2 = qc / (ok2 ? q : T(1)), u_lin = -qc / (ok_lin ? qb : T(1));
   const bool quadratic = ok1;
-  const T candidates[5] = {quadratic && has_real && ok1 ? u1 : T(0),
-                           quadratic && has_real && ok2 ? u2 : T(0),
-                           !quadratic && ok_lin ? u_lin : T(0), T(0), T(1)};
-  T largest = T(0);
-  for (int c = 0; c < 5; ++c) {
-    T u = candidates[c];
-    u = u < T(0) ? T(0) : u;  // jnp.clip: NaN stays NaN
+  // |kappa(u)| <= bound at u clipped to [0, 1] (as jnp.clip: NaN stays NaN)
+  const auto within = [&](T u) __attribute__((always_inline)) {
+    u = u < T(0) ? T(0) : u;
     u = u > T(1) ? T(1) : u;
-    const T kappa = alpha[0] + u * (alpha[1] + u * (alpha[2] + u * alpha[3]));
-    largest = c == 0 ? std::abs(kappa) : NanMax(largest, std::abs(kappa));
-  }
-  return largest;
+    return std::abs(a0 + u * (a1 + u * (a2 + u * a3))) <= bound;
+  };
+  return within(quadratic && has_real && ok1 ? u1 : T(0)) &
+         within(quadratic && has_real && ok2 ? u2 : T(0)) &
+         within(!quadratic && ok_lin ? u_lin : T(0)) & within(T(0)) & within(T(1));
 }
+
+// The checks' inputs and outputs: params (n, 5), goal rows (n, width), states (n, S, 5), the
+// curvature basis (4 x 4) and limit, the tolerance; endpoint_error (n, 3), feasible, converged.
+template <typename T>
+struct Checks {
+  const T* params;
+  const T* goals;
+  const T* states;
+  const T* basis;
+  T bound, tol;
+  size_t width, S;
+  T* err;
+  bool* ok;
+  bool* done;
+};
+
+// Rows [0, n) of the checks. converged is every error <= tol (false for NaN, as the max's
+// comparison is). Feasibility, the costly part, goes kChecksLanes rows at a time: their params
+// copied lane by lane, then one branch-free pass over the lanes, which vectorises (finite is
+// |param| <= the largest finite value).
+constexpr size_t kChecksLanes = 16;
+
+template <typename T>
+TRAJGEN_INLINE void ChecksBody(const Checks<T>& k, size_t n) {
+  for (size_t row = 0; row < n; ++row) {
+    const T* last = k.states + (row * k.S + k.S - 1) * 5;
+    const T* goal = k.goals + row * k.width;
+    const T e0 = std::abs(last[1] - goal[0]), e1 = std::abs(last[2] - goal[1]);
+    const T e2 = std::abs(last[3] - goal[2]);
+    k.err[row * 3] = e0;
+    k.err[row * 3 + 1] = e1;
+    k.err[row * 3 + 2] = e2;
+    k.done[row] = (e0 <= k.tol) & (e1 <= k.tol) & (e2 <= k.tol);
+  }
+  const T largest_finite = std::numeric_limits<T>::max();
+  for (size_t row0 = 0; row0 < n; row0 += kChecksLanes) {
+    const size_t lanes = std::min(kChecksLanes, n - row0);
+    T q[5][kChecksLanes];
+    for (size_t l = 0; l < kChecksLanes; ++l)
+      for (int c = 0; c < 5; ++c) q[c][l] = k.params[(row0 + std::min(l, lanes - 1)) * 5 + c];
+    bool ok[kChecksLanes];
+#pragma omp simd
+    for (size_t l = 0; l < kChecksLanes; ++l) {
+      const T k0 = q[0][l], k1 = q[1][l], k2 = q[2][l], k3 = q[3][l], sf = q[4][l];
+      const bool finite = (std::abs(k0) <= largest_finite) & (std::abs(k1) <= largest_finite) &
+                          (std::abs(k2) <= largest_finite) & (std::abs(k3) <= largest_finite) &
+                          (std::abs(sf) <= largest_finite);
+      ok[l] = (sf > T(0)) & finite & CurvatureWithin(k0, k1, k2, k3, k.basis, k.bound);
+    }
+    for (size_t l = 0; l < lanes; ++l) k.ok[row0 + l] = ok[l];
+  }
+}
+
+TRAJGEN_CLONES void ChecksRangeF32(const Checks<float>& k, size_t n) { ChecksBody(k, n); }
+TRAJGEN_CLONES void ChecksRangeF64(const Checks<double>& k, size_t n) { ChecksBody(k, n); }
 
 template <ffi::DataType DT>
 ffi::Error PlanChecksImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<DT> goals,
@@ -888,25 +937,16 @@ ffi::Error PlanChecksImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buf
                                     sin_series, cos_series, states, nullptr);
   if (error.failure()) return error;
   const size_t width = goals.element_count() / n, S = static_cast<size_t>(samples);
-  const T* p = params.typed_data();
-  const T* g = goals.typed_data();
-  const T* st = states->typed_data();
-  const T bound = limit.typed_data()[0], tol = T(tolerance);
-  T* err = endpoint_error->typed_data();
-  bool* ok = feasible->typed_data();
-  bool* done = converged->typed_data();
-  for (size_t row = 0; row < n; ++row) {
-    const T* last = st + (row * S + S - 1) * 5;
-    T worst = T(0);
-    for (int c = 0; c < 3; ++c) {
-      err[row * 3 + c] = std::abs(last[1 + c] - g[row * width + c]);
-      worst = c == 0 ? err[row * 3] : NanMax(worst, err[row * 3 + c]);
-    }
-    done[row] = worst <= tol;
-    const T* q = p + row * 5;
-    bool finite = true;
-    for (int c = 0; c < 5; ++c) finite = finite && std::isfinite(q[c]);
-    ok[row] = q[4] > T(0) && finite && MaxAbsCurvature(q, curvature_basis.begin()) <= bound;
+  T basis[16];
+  for (int i = 0; i < 16; ++i) basis[i] = T(curvature_basis[i]);
+  const Checks<T> checks{params.typed_data(), goals.typed_data(), states->typed_data(), basis,
+                         limit.typed_data()[0], T(tolerance), width, S,
+                         endpoint_error->typed_data(), feasible->typed_data(),
+                         converged->typed_data()};
+  if constexpr (DT == ffi::F32) {
+    ChecksRangeF32(checks, n);
+  } else {
+    ChecksRangeF64(checks, n);
   }
   return ffi::Error::Success();
 }

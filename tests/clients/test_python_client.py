@@ -202,6 +202,33 @@ def test_invalid_input_names_the_field(service, kind):
     assert info.value.field == "goals" and info.value.http_status is None
 
 
+@pytest.mark.parametrize("kind", ("grpc", "async-grpc"))
+def test_packed_goals_and_goal_messages_get_the_same_answers(service, planner, kind):
+    # The gRPC clients send Generate's goals packed by default; a message a goal on request.
+    request = tc_core.generate_operation(
+        GOALS, num_samples=8, jacobians=False, refine_steps=0, vehicle=None, speed_profile=None,
+        timeout_ms=None, priority=None, default_timeout_s=1.0, packed_goals=True).message(1.0)
+    assert not request.goals
+    np.testing.assert_array_equal(np.frombuffer(request.goals_float64_le, "<f8").reshape(3, 5),
+                                  GOALS)
+    assert CLIENTS[kind](service.grpc_target).packed_goals is True
+    expected = planner.generate(GOALS, num_samples=8, refine_steps=1)
+    errors = []
+    for packed in (True, False):
+        result = _use(kind, service.grpc_target,
+                      lambda c: c.generate(GOALS, num_samples=8, refine_steps=1),
+                      packed_goals=packed)
+        np.testing.assert_array_equal(result.params, expected.params)
+        np.testing.assert_array_equal(result.states, expected.states)
+        np.testing.assert_array_equal(result.converged, expected.converged)
+        with pytest.raises(tc.InvalidRequest) as info:
+            _use(kind, service.grpc_target,
+                 lambda c: c.generate([GOALS[0], [5.0, 1.0, 0.2, math.inf, 0.0]], num_samples=8),
+                 packed_goals=packed)
+        errors.append((info.value.field, str(info.value)))
+    assert errors[0] == errors[1] and errors[0][0] == "goals[1].kappa0", errors
+
+
 def test_rest_without_orjson(service, planner, monkeypatch):
     monkeypatch.setattr(tc_core, "orjson", None)  # the standard library's json instead
     with tc.RestClient(service.url) as client:

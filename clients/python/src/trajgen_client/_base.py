@@ -26,12 +26,13 @@ T = TypeVar("T")
 
 
 class _Common:
-    def __init__(self, *, timeout_s: float = DEFAULT_TIMEOUT_S,
-                 retry: RetryPolicy = DEFAULT_RETRY) -> None:
+    def __init__(self, *, timeout_s: float = DEFAULT_TIMEOUT_S, retry: RetryPolicy = DEFAULT_RETRY,
+                 packed_goals: bool = False) -> None:
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
         self.timeout_s = float(timeout_s)
         self.retry = retry
+        self.packed_goals = bool(packed_goals)  # gRPC Generate's goals as one bytes field
 
 
 class SyncClient(_Common, abc.ABC):
@@ -66,7 +67,7 @@ class SyncClient(_Common, abc.ABC):
         return self._run(_core.generate_operation(
             goals, num_samples=num_samples, jacobians=jacobians, refine_steps=refine_steps,
             vehicle=vehicle, speed_profile=speed_profile, timeout_ms=timeout_ms,
-            priority=priority, default_timeout_s=self.timeout_s))
+            priority=priority, default_timeout_s=self.timeout_s, packed_goals=self.packed_goals))
 
     def vjp(self, goals: np.ndarray | Any, state_cotangents: np.ndarray | Any, *,
             control_cotangents: np.ndarray | Any | None = None,
@@ -163,7 +164,7 @@ class AsyncClient(_Common, abc.ABC):
         return await self._run(_core.generate_operation(
             goals, num_samples=num_samples, jacobians=jacobians, refine_steps=refine_steps,
             vehicle=vehicle, speed_profile=speed_profile, timeout_ms=timeout_ms,
-            priority=priority, default_timeout_s=self.timeout_s))
+            priority=priority, default_timeout_s=self.timeout_s, packed_goals=self.packed_goals))
 
     async def vjp(self, goals: np.ndarray | Any, state_cotangents: np.ndarray | Any, *,
                   control_cotangents: np.ndarray | Any | None = None,

@@ -209,6 +209,14 @@ def _goal_messages(rows: np.ndarray) -> list[pb.Goal]:
     return [pb.Goal(x=r[0], y=r[1], theta=r[2], kappa0=r[3], kappa_f=r[4]) for r in rows.tolist()]
 
 
+def _goal_fields(rows: np.ndarray, packed: bool) -> dict[str, Any]:
+    """A GenerateRequest's goals: `goals_float64_le` (the `(n, 5)` rows as little-endian float64
+    bytes, 40 a goal) when packed, else one Goal message a goal."""
+    if packed:
+        return {"goals_float64_le": np.ascontiguousarray(rows, "<f8").tobytes()}
+    return {"goals": _goal_messages(rows)}
+
+
 def dumps(body: Any) -> bytes:
     """JSON bytes. NaN and inf are sent (stdlib: `NaN`; orjson: null) for the server to reject
     with the field named, rather than checked twice."""
@@ -224,9 +232,10 @@ def loads(content: bytes) -> Any:
 def generate_operation(goals: Any, *, num_samples: int, jacobians: bool, refine_steps: int,
                        vehicle: Vehicle | None, speed_profile: SpeedProfile | None,
                        timeout_ms: float | None, priority: Priority | None,
-                       default_timeout_s: float) -> Operation[GenerateResult]:
+                       default_timeout_s: float,
+                       packed_goals: bool = False) -> Operation[GenerateResult]:
     """POST /v1/trajectories:generate (JSON in, protobuf out) and Generate (float32 states and
-    controls)."""
+    controls; the goals packed into one bytes field when `packed_goals`)."""
     rows = goal_rows(goals)
     if priority not in _PRIORITY:
         raise InvalidRequest(f"priority must be 'realtime' or 'bulk', got {priority!r}",
@@ -244,7 +253,7 @@ def generate_operation(goals: Any, *, num_samples: int, jacobians: bool, refine_
         return data
 
     def message(ms: float) -> pb.GenerateRequest:
-        request = pb.GenerateRequest(goals=_goal_messages(rows), **options, timeout_ms=ms,
+        request = pb.GenerateRequest(**_goal_fields(rows, packed_goals), **options, timeout_ms=ms,
                                      priority=_PRIORITY[priority],
                                      states_encoding=pb.STATES_ENCODING_FLOAT32_LE)
         _set_vehicle_and_profile(request, vehicle, speed_profile)

@@ -1,7 +1,8 @@
 """gRPC clients (grpc and grpc.aio) over the client's own generated stubs of trajgen.v1.
 
-States come back as one float32 bytes field (STATES_ENCODING_FLOAT32_LE), and the receive limit
-is raised to what the server may send (gRPC's default is 4 MiB).
+States come back as one float32 bytes field (STATES_ENCODING_FLOAT32_LE), Generate's goals go as
+one float64 bytes field (`goals_float64_le`; packed_goals=False: a message a goal), and the
+receive limit is raised to what the server may send (gRPC's default is 4 MiB).
 """
 
 from __future__ import annotations
@@ -53,13 +54,17 @@ class GrpcClient(SyncClient):
       retry: backoff for RESOURCE_EXHAUSTED (honouring retry-after-ms) and UNAVAILABLE.
       credentials: TLS channel credentials (None: plaintext).
       options: extra channel options, after (so overriding) the client's own.
+      packed_goals: send Generate's goals as one bytes field (`goals_float64_le`, 40 bytes a
+        goal) rather than a message a goal: less work on both sides for many goals. A server from
+        before trajgen.v1 had that field sees no goals and answers INVALID_ARGUMENT ("goals");
+        False sends messages, which every server reads.
     """
 
     def __init__(self, target: str, *, token: str | None = None,
                  timeout_s: float = DEFAULT_TIMEOUT_S, retry: RetryPolicy = DEFAULT_RETRY,
                  credentials: grpc.ChannelCredentials | None = None,
-                 options: ChannelOptions = ()) -> None:
-        super().__init__(timeout_s=timeout_s, retry=retry)
+                 options: ChannelOptions = (), packed_goals: bool = True) -> None:
+        super().__init__(timeout_s=timeout_s, retry=retry, packed_goals=packed_goals)
         self._channel = (grpc.secure_channel(target, credentials, _options(options)) if credentials
                          else grpc.insecure_channel(target, _options(options)))
         self._stub = pb_grpc.TrajectoryServiceStub(self._channel)
@@ -94,8 +99,8 @@ class AsyncGrpcClient(AsyncClient):
     def __init__(self, target: str, *, token: str | None = None,
                  timeout_s: float = DEFAULT_TIMEOUT_S, retry: RetryPolicy = DEFAULT_RETRY,
                  credentials: grpc.ChannelCredentials | None = None,
-                 options: ChannelOptions = ()) -> None:
-        super().__init__(timeout_s=timeout_s, retry=retry)
+                 options: ChannelOptions = (), packed_goals: bool = True) -> None:
+        super().__init__(timeout_s=timeout_s, retry=retry, packed_goals=packed_goals)
         self._target, self._credentials, self._options = target, credentials, _options(options)
         self._channel: grpc.aio.Channel | None = None
         self._stub: pb_grpc.TrajectoryServiceStub | None = None

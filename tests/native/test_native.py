@@ -341,3 +341,34 @@ def test_planner_outputs_agree_between_the_kernels(planners, variant):
             scale = max(1.0, float(np.abs(value).max()))
             np.testing.assert_allclose(native_out[key], value, rtol=0, atol=atol * scale,
                                        err_msg=key)
+
+
+def test_trailing_copies_of_a_row_get_that_rows_outputs(model):
+    # A batch padded to its bucket ends in copies of its last row, which each kernel computes once
+    # and copies. Every output row must be bitwise what the same row gives where the copies come
+    # first (and are all computed); a trailing row that repeats the params but not the chain
+    # of the chained Jacobian is computed.
+    config, params = model
+    tables = native.net_tables(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params))
+    limit = spiral.curvature_limit(DEFAULT_VEHICLE, jnp.float32)
+    goals = _goal_rows(config, 37, seed=8).astype(np.float32)
+    copies = np.repeat(goals[-1:], 27, axis=0)
+    chain = np.random.default_rng(8).normal(size=(64, 5, 5)).astype(np.float32)
+
+    @jax.jit
+    def kernels(rows, chain):
+        p = native.goal_params(rows, tables, net_layout(config))
+        states, error, feasible, converged = native.plan_checks(p, rows, limit, 9,
+                                                                SERVING_TOLERANCE)
+        return (p, states, error, feasible, converged, native.sample_states(p, 2),
+                *native.sample_states_and_jacobian(p, 9, chain=chain))
+
+    trailing = kernels(np.concatenate([goals, copies]), chain)
+    first = kernels(np.concatenate([copies, goals]), np.concatenate([chain[37:], chain[:37]]))
+    for name, got, want in zip(("params", "states", "endpoint_error", "feasible", "converged",
+                                "2 states", "chained states", "chained jacobian"),
+                               trailing, first):
+        np.testing.assert_array_equal(got, np.concatenate([want[27:], want[:27]]), err_msg=name)
+    params_out, jacobian = np.asarray(trailing[0]), np.asarray(trailing[-1])
+    assert (params_out[36:] == params_out[36]).all()  # the copies' params are equal
+    assert not (jacobian[36:] == jacobian[36]).all()  # and their chains are not

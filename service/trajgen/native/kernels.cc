@@ -45,6 +45,29 @@ ffi::Error SizeError(const char* what) {
   return ffi::Error::InvalidArgument(std::string("trajgen kernel: ") + what);
 }
 
+// A batch padded to its bucket ends in copies of its last row (planner._pad_rows). Every kernel
+// here computes a row from that row alone, so trailing copies are computed once and their outputs
+// copied: rows [0, RowsToCompute) are computed, then CopyTrailing fills the rest.
+// The rows to compute of n rows of `a` (width_a values each) and, if given, of `b` alongside:
+// all but those that equal the row before them bit for bit (in both).
+template <typename T>
+size_t RowsToCompute(size_t n, const T* a, size_t width_a, const T* b = nullptr,
+                     size_t width_b = 0) {
+  const auto same = [](const T* x, size_t width, size_t row) {
+    return std::memcmp(x + row * width, x + (row - 1) * width, width * sizeof(T)) == 0;
+  };
+  size_t m = n;
+  while (m > 1 && same(a, width_a, m - 1) && (b == nullptr || same(b, width_b, m - 1))) --m;
+  return m;
+}
+
+// Rows [computed, n) of out (width values each) set to row computed - 1.
+template <typename T>
+void CopyTrailing(T* out, size_t width, size_t computed, size_t n) {
+  for (size_t row = computed; row < n; ++row)
+    std::memcpy(out + row * width, out + (computed - 1) * width, width * sizeof(T));
+}
+
 // ---------------------------------------------------------------------------------------------
 // Sparse IRBFN: per-region outputs for each (row, neighbour) pair
 //
@@ -764,25 +787,28 @@ ffi::Error SpiralImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<
       (chain != nullptr && (jac == nullptr || chain->element_count() != n * 25)))
     return SizeError("spiral: buffer sizes do not match the attributes");
   const SinCosConstants<T> kc(half_pi, sin_series, cos_series);
+  const size_t computed = RowsToCompute(n, params.typed_data(), 5,
+                                        chain != nullptr ? chain->typed_data() : nullptr, 25);
   Spiral s{params.untyped_data(), heading_nodes.untyped_data(), node_weights.untyped_data(),
            heading_samples.untyped_data(), curvature_samples.untyped_data(),
            u_samples.untyped_data(), chain != nullptr ? chain->untyped_data() : nullptr,
            states->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
-           static_cast<int64_t>(n),
-           samples, per_gap};
+           static_cast<int64_t>(computed), samples, per_gap};
   // Shared with the pool from kMinNodesPerTask quadrature nodes a task: below that the thread's
   // wake-up cost more than its half (docs/benchmarks.md's machine: 512 trajectories of 2 samples,
   // 48 nodes each, took 0.06 ms shared against 0.04 ms alone; of 100 samples, 198 nodes each,
   // 0.18 ms shared against 0.25 ms alone).
   const int64_t nodes = static_cast<int64_t>(G);
   const int64_t per_task = std::max<int64_t>(8 * kLanes, (kMinNodesPerTask + nodes - 1) / nodes);
-  Parallel(pool, static_cast<int64_t>(n), per_task, [&](int64_t begin, int64_t end) {
+  Parallel(pool, static_cast<int64_t>(computed), per_task, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
       SpiralRangeF32(s, kc, begin, end);
     } else {
       SpiralRangeF64(s, kc, begin, end);
     }
   });
+  CopyTrailing(states->typed_data(), S * 5, computed, n);
+  if (jac != nullptr) CopyTrailing((*jac)->typed_data(), S * 20, computed, n);
   return ffi::Error::Success();
 }
 
@@ -1123,7 +1149,8 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals,
       bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
       params->element_count() != rows * width)
     return SizeError("goal params: buffer sizes do not match the attributes");
-  const int64_t n = static_cast<int64_t>(rows);
+  const int64_t n = static_cast<int64_t>(RowsToCompute(rows, goals.typed_data(),
+                                                       static_cast<size_t>(goal_width)));
   std::vector<std::vector<T>> bounds(J);  // from the index, as irbfn._cell_bounds, in double
   for (size_t j = 0; j < J; ++j)
     for (int64_t c = 0; c <= num_cells[j]; ++c)
@@ -1135,9 +1162,10 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals,
     constexpr bool kShaped = kJ > 0 && kM > 0;
     const int64_t P = kShaped ? IntPow(kM, kJ) : per_row, E = kShaped ? 2 * kJ * kM : edges;
     const size_t Jc = kShaped ? size_t(kJ) : J;
-    std::vector<T> xn(rows * inputs), args(rows * E), gamma(rows * P), pair_out(rows * P * outputs);
-    std::vector<int64_t> first(rows * Jc);
-    std::vector<int32_t> regions(rows * P);
+    const auto m = static_cast<size_t>(n);
+    std::vector<T> xn(m * inputs), args(m * E), gamma(m * P), pair_out(m * P * outputs);
+    std::vector<int64_t> first(m * Jc);
+    std::vector<int32_t> regions(m * P);
     GridArguments<T, kJ, kM>(grid, bounds, goals.typed_data(), goal_width, inputs, 0, n, E,
                              xn.data(), args.data(), first.data());
     if constexpr (DT == ffi::F32) {
@@ -1201,6 +1229,7 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals,
         out[row * width + q] = param_sources[q] >= 0 ? y[param_sources[q]]
                                                      : g[row * goal_width - 1 - param_sources[q]];
     }
+    CopyTrailing(out, static_cast<size_t>(width), static_cast<size_t>(n), rows);
     return ffi::Error::Success();
   };
   bool default_grid = J == 3;

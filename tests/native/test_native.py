@@ -372,3 +372,24 @@ def test_trailing_copies_of_a_row_get_that_rows_outputs(model):
     params_out, jacobian = np.asarray(trailing[0]), np.asarray(trailing[-1])
     assert (params_out[36:] == params_out[36]).all()  # the copies' params are equal
     assert not (jacobian[36:] == jacobian[36]).all()  # and their chains are not
+
+    # The pair kernel and its Jacobian (the planner's Jacobian call), tangents not copies.
+    rng = np.random.default_rng(9)
+    xn = rng.uniform(-1.0, 1.0, (37, 4)).astype(np.float32)
+    regions = rng.integers(0, tables.bias.shape[0], (37, 8)).astype(np.int32)
+    gamma = rng.uniform(0.0, 1.0, (37, 8)).astype(np.float32)
+    tangents = rng.normal(size=(64, 4)).astype(np.float32)
+
+    @jax.jit
+    def pairs(xn, regions, gamma, tangents):
+        return jax.jvp(lambda x: native.region_outputs(x, regions, gamma, tables), (xn,),
+                       (tangents,))
+
+    def stacked(at_end: bool):
+        parts = [(a, np.repeat(a[-1:], 27, axis=0)) for a in (xn, regions, gamma)]
+        return [np.concatenate(p if at_end else p[::-1]) for p in parts]
+
+    trailing = pairs(*stacked(True), tangents)
+    first = pairs(*stacked(False), np.concatenate([tangents[37:], tangents[:37]]))
+    for name, got, want in zip(("region outputs", "their tangents"), trailing, first):
+        np.testing.assert_array_equal(got, np.concatenate([want[27:], want[:27]]), err_msg=name)

@@ -20,6 +20,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <cstring>
+#include <initializer_list>
 #include <limits>
 #include <memory>
 #include <mutex>
@@ -47,17 +48,27 @@ ffi::Error SizeError(const char* what) {
 
 // A batch padded to its bucket ends in copies of its last row (planner._pad_rows). Every kernel
 // here computes a row from that row alone, so trailing copies are computed once and their outputs
-// copied: rows [0, RowsToCompute) are computed, then CopyTrailing fills the rest.
-// The rows to compute of n rows of `a` (width_a values each) and, if given, of `b` alongside:
-// all but those that equal the row before them bit for bit (in both).
-template <typename T>
-size_t RowsToCompute(size_t n, const T* a, size_t width_a, const T* b = nullptr,
-                     size_t width_b = 0) {
-  const auto same = [](const T* x, size_t width, size_t row) {
-    return std::memcmp(x + row * width, x + (row - 1) * width, width * sizeof(T)) == 0;
+// copied: rows [0, RowsToCompute) are computed, then CopyTrailing fills the rest. (500 goals in
+// the 512 bucket compute 500 rows; 100 goals, 100 rather than 512.)
+
+// One input of RowsToCompute: its data and the bytes of one row.
+struct RowBytes {
+  const void* data;
+  size_t bytes;
+};
+
+// The rows to compute of n rows of every input: all but the trailing ones that equal the row
+// before them bit for bit, in every input.
+inline size_t RowsToCompute(size_t n, std::initializer_list<RowBytes> inputs) {
+  const auto same_as_previous = [](const RowBytes& in, size_t row) {
+    const auto* at = static_cast<const unsigned char*>(in.data) + row * in.bytes;
+    return std::memcmp(at, at - in.bytes, in.bytes) == 0;
   };
   size_t m = n;
-  while (m > 1 && same(a, width_a, m - 1) && (b == nullptr || same(b, width_b, m - 1))) --m;
+  while (m > 1 && std::all_of(inputs.begin(), inputs.end(), [&](const RowBytes& in) {
+           return same_as_previous(in, m - 1);
+         }))
+    --m;
   return m;
 }
 
@@ -396,12 +407,22 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
       out->element_count() != pairs * outputs ||
       (jac != nullptr && (*jac)->element_count() != pairs * outputs * inputs))
     return SizeError("irbfn: buffer sizes do not match the attributes");
+  using T = ffi::NativeType<DT>;
+  const auto per = static_cast<size_t>(per_row);
+  const size_t computed = RowsToCompute(
+      rows, {{xn.untyped_data(), static_cast<size_t>(inputs) * sizeof(T)},
+             {regions.untyped_data(), per * sizeof(int32_t)}, {gamma.untyped_data(), per * sizeof(T)}});
   Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(),
         scaled_centres.untyped_data(),
         inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
         out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
-        static_cast<int64_t>(rows), per_row, inputs, outputs, centres_per_region, num_regions};
-  return EvaluatePairs<DT>(pool, s, gamma.typed_data(), skip_below, 1024);
+        static_cast<int64_t>(computed), per_row, inputs, outputs, centres_per_region, num_regions};
+  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.typed_data(), skip_below, 1024);
+  if (error.failure()) return error;
+  const size_t values = per * static_cast<size_t>(outputs);
+  CopyTrailing(out->typed_data(), values, computed, rows);
+  if (jac != nullptr) CopyTrailing((*jac)->typed_data(), values * inputs, computed, rows);
+  return error;
 }
 
 template <ffi::DataType DT>
@@ -787,8 +808,10 @@ ffi::Error SpiralImpl(ffi::ThreadPool pool, ffi::Buffer<DT> params, ffi::Buffer<
       (chain != nullptr && (jac == nullptr || chain->element_count() != n * 25)))
     return SizeError("spiral: buffer sizes do not match the attributes");
   const SinCosConstants<T> kc(half_pi, sin_series, cos_series);
-  const size_t computed = RowsToCompute(n, params.typed_data(), 5,
-                                        chain != nullptr ? chain->typed_data() : nullptr, 25);
+  const RowBytes params_rows{params.untyped_data(), 5 * sizeof(T)};
+  const size_t computed =
+      chain != nullptr ? RowsToCompute(n, {params_rows, {chain->untyped_data(), 25 * sizeof(T)}})
+                       : RowsToCompute(n, {params_rows});
   Spiral s{params.untyped_data(), heading_nodes.untyped_data(), node_weights.untyped_data(),
            heading_samples.untyped_data(), curvature_samples.untyped_data(),
            u_samples.untyped_data(), chain != nullptr ? chain->untyped_data() : nullptr,
@@ -1149,8 +1172,8 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals,
       bias.element_count() != static_cast<size_t>(num_regions * outputs) ||
       params->element_count() != rows * width)
     return SizeError("goal params: buffer sizes do not match the attributes");
-  const int64_t n = static_cast<int64_t>(RowsToCompute(rows, goals.typed_data(),
-                                                       static_cast<size_t>(goal_width)));
+  const int64_t n = static_cast<int64_t>(
+      RowsToCompute(rows, {{goals.untyped_data(), static_cast<size_t>(goal_width) * sizeof(T)}}));
   std::vector<std::vector<T>> bounds(J);  // from the index, as irbfn._cell_bounds, in double
   for (size_t j = 0; j < J; ++j)
     for (int64_t c = 0; c <= num_cells[j]; ++c)

@@ -5,7 +5,8 @@ it stands and as `--against REV` had it (`git archive`: the kernels with their b
 planner that calls them), builds each copy's `service/trajgen/native/kernels.cc` beside it with
 setup.py's compiler flags, and times
 `Planner.run_bucket` on set P (500 noisy goals, the 512 bucket; params only, params + 100 states,
-and with Jacobians) in child processes that take turns, PAIRS pairs in alternating order, so both
+and with Jacobians), and the same calls on the first 100 goals of each set (a part-filled 512
+bucket, padded with copies of the last goal) in child processes that take turns, PAIRS pairs in alternating order, so both
 builds see the same machine. Each child runs the three calls round-robin in blocks; a build's
 figure is the median over its children of their median call. The children also return the params
 of one goal set, so the table says how far the two builds' results differ.
@@ -54,6 +55,7 @@ KERNELS = "service/trajgen/native/kernels.cc"
 ISAS = ("native", "x86-64-v3")
 FULL = {"pairs": 6, "blocks": 8, "calls": {"params": 200, "states": 100, "jacobians": 20}}
 QUICK = {"pairs": 1, "blocks": 2, "calls": {"params": 20, "states": 10, "jacobians": 3}}
+PART = 100  # goals of the part-filled bucket's calls
 
 CHILD = r"""
 import json, sys, time
@@ -69,13 +71,15 @@ assert planner.native, trajgen.native.unavailable_reason()
 pool = bp.noisy_set_p(50)
 variants = {{"params": Variant(num_samples=0), "states": Variant(num_samples=100),
              "jacobians": Variant(num_samples=100, jacobians=True)}}
+calls = {{f"{{name}}{{suffix}}": (variant, rows, {calls}[name]) for suffix, rows in (("", 500),
+         ("@part", {part})) for name, variant in variants.items()}}
 for variant in variants.values():
     planner.run_bucket(pool[0], variant)  # compile
-times = {{name: [] for name in variants}}
+times = {{name: [] for name in calls}}
 for block in range({blocks}):
-    for name, variant in variants.items():
-        for i in range({calls}[name]):
-            goals = pool[(block + i) % len(pool)]
+    for name, (variant, rows, count) in calls.items():
+        for i in range(count):
+            goals = pool[(block + i) % len(pool)][:rows]
             t0 = time.perf_counter()
             planner.run_bucket(goals, variant)
             times[name].append(time.perf_counter() - t0)
@@ -144,7 +148,7 @@ def build_package(revision: str | None, into: Path, isa: str) -> Path:
 def run_child(folder: Path, library: Path, reps: dict) -> dict:
     env = {**os.environ, "PYTHONPATH": str(folder)}
     code = CHILD.format(bench=str(Path(__file__).resolve().parent), library=str(library),
-                        blocks=reps["blocks"], calls=reps["calls"])
+                        blocks=reps["blocks"], calls=reps["calls"], part=PART)
     return run_json_child(code, env)
 
 
@@ -184,11 +188,12 @@ def main(argv: list[str] | None = None) -> int:
 
     labels = {"params": "params only (num_samples=0)", "states": "params + 100 states",
               "jacobians": "params + 100 states, jacobians=True"}
-    lines = [f"| 500 goals, `run_bucket` | {base_rev} (ms) | this checkout (ms) | speed-up |",
+    lines = [f"| `run_bucket` | {base_rev} (ms) | this checkout (ms) | speed-up |",
              "|---|---:|---:|---:|"]
-    for call, label in labels.items():
-        base, now = median("base", call), median("now", call)
-        lines.append(f"| {label} | {base:.3f} | {now:.3f} | {base / now:.2f}x |")
+    for suffix, goals in (("", "500 goals"), ("@part", f"{PART} goals (512 bucket)")):
+        for call, label in labels.items():
+            base, now = median("base", call + suffix), median("now", call + suffix)
+            lines.append(f"| {goals}, {label} | {base:.3f} | {now:.3f} | {base / now:.2f}x |")
     table = "\n".join(lines)
     per_pair = [b["median_ms"]["params"] / n["median_ms"]["params"]
                 for b, n in zip(runs["base"], runs["now"])]
@@ -204,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
            if args.isa == "native" else "x86-64-v3 (AVX2): both builds without their AVX-512 clones")
     section = f"""{SECTIONS[args.isa]}
 
-The planner's calls on set P with the `trajgen` package of this checkout against the package
+The planner's calls on set P, and on its first {PART} goals (the 512 bucket, part-filled), with
+the `trajgen` package of this checkout against the package
 at {base_rev}, each with its native kernels (`{KERNELS}`) built by the same flags;
 the model and JAX are the same in both. Written by `bench/bench_kernels.py` (its docstring
 gives the method).
@@ -215,8 +221,9 @@ gives the method).
 {machine_bullet(info, load, load_end)}
 - Kernels: {isa}; flags: setup.py's `{' '.join(setup_flags())}`
 - Method: {2 * reps['pairs']} child processes that took turns ({reps['pairs']} pairs, the order
-  alternating), each running the three calls round-robin, {reps['blocks']} blocks of
-  {reps['calls']['params']}, {reps['calls']['states']} and {reps['calls']['jacobians']} calls;
+  alternating), each running the six calls round-robin, {reps['blocks']} blocks of
+  {reps['calls']['params']}, {reps['calls']['states']} and {reps['calls']['jacobians']} calls
+  (at 500 goals, then at {PART});
   each figure is the median over a build's children of their median call.
 - Params only, {base_rev} / this checkout, pair by pair: {', '.join(f'{g:.2f}' for g in per_pair)}
 - The two builds' params of one goal set differ by at most {differ:.1e} (largest

@@ -37,6 +37,7 @@ from trajgen.limits import (
     MAX_NUM_SAMPLES,
     MAX_REFINE_STEPS,
     SERVING_TOLERANCE,
+    STATE_COLUMNS,
     VehicleProfile,
 )
 from trajgen.model import irbfn
@@ -315,9 +316,10 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
                       jax.vmap(lambda p: spiral.is_feasible(p, variant.vehicle))(params),
                       jnp.max(endpoint_error, axis=1) <= SERVING_TOLERANCE)
         endpoint_error, feasible, converged = checks
+        if variant.num_samples:  # else run_bucket adds empty states: an output costs ~5 us a call
+            out["states"] = states[:, : variant.num_samples]
         out.update({
             "params": params,
-            "states": states[:, : variant.num_samples],
             "endpoint_error": endpoint_error,
             "in_domain": in_model_domain(config, goals),
             "feasible": feasible,
@@ -505,6 +507,8 @@ class Planner:
         out = fn(self.serving_weights, np.ascontiguousarray(padded, np.float32))
         if fn._cache_size() != before:
             self.compiles += 1
+        if not variant.num_samples:  # the function has no states output (build_plan_fn)
+            out = {**out, "states": np.empty((n, 0, len(STATE_COLUMNS)), out["params"].dtype)}
         # jit returns a dict in sorted key order; Plan's order lets Plan.of take its fast path
         return {k: np.asarray(out[k])[:n] for k in sorted(out, key=_plan_rank)}, size
 

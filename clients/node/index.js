@@ -139,6 +139,21 @@ function toGoals(goals) {
 }
 
 /**
+ * The goals as `goals_float64_le`: one buffer of little-endian float64, five values a goal (x, y,
+ * theta, kappa0, kappa_f), which the server parses without a message per goal.
+ * @param {GoalLike[]} goals
+ */
+function packGoals(goals) {
+  const rows = toGoals(goals);
+  const view = new DataView(new ArrayBuffer(rows.length * 40));
+  rows.forEach((g, i) => {
+    [g.x, g.y, g.theta, g.kappa0, g.kappa_f].forEach((v, c) => view.setFloat64(i * 40 + c * 8, v,
+      true));
+  });
+  return Buffer.from(view.buffer);
+}
+
+/**
  * @typedef {object} GenerateOptions
  * @property {number} [numSamples] states per trajectory: 0 or 2..1000 (server default 100)
  * @property {boolean} [jacobians] also return d(params, states)/d(goal)
@@ -149,6 +164,9 @@ function toGoals(goals) {
  * @property {number} [requestId] echoed in the response
  * @property {'packed'|'float32'|string|number} [statesEncoding] 'float32': all states in one
  *   Float32Array `result.states` (n x S x 5), cheaper for large responses
+ * @property {'packed'|'messages'} [goalEncoding] 'packed' (the default): the goals as one float64
+ *   bytes field (`goals_float64_le`); 'messages': a Goal message a goal, for a server from before
+ *   that field
  * @property {number} [deadlineMs] gRPC deadline of this call (default: the client's)
  * @property {import('@grpc/grpc-js').Metadata} [metadata] extra call metadata
  */
@@ -160,7 +178,15 @@ function toGoals(goals) {
  */
 function generateRequest(goals, options = {}) {
   /** @type {Record<string, any>} */
-  const req = { goals: toGoals(goals) };
+  const req = {};
+  const encoding = options.goalEncoding === undefined ? 'packed' : options.goalEncoding;
+  if (encoding === 'packed') {
+    req.goals_float64_le = packGoals(goals);
+  } else if (encoding === 'messages') {
+    req.goals = toGoals(goals);
+  } else {
+    throw new TypeError(`goalEncoding must be 'packed' or 'messages', got ${String(encoding)}`);
+  }
   if (options.numSamples !== undefined) req.num_samples = options.numSamples;
   if (options.jacobians !== undefined) req.jacobians = Boolean(options.jacobians);
   if (options.refineSteps !== undefined) req.refine_steps = options.refineSteps;

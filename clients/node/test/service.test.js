@@ -24,6 +24,27 @@ test.describe('trajgen gRPC client', { skip }, () => {
   });
   test.after(() => client && client.close());
 
+  test('packed goals (the default) and goal messages get the same answers and errors', async () => {
+    const packed = await client.generate(GOALS, { numSamples: S, statesEncoding: 'float32' });
+    const messages = await client.generate(GOALS, { numSamples: S, statesEncoding: 'float32',
+      goalEncoding: 'messages' });
+    assert.deepEqual(packed.states, messages.states);
+    assert.deepEqual(packed.trajectories.map((t) => t.params),
+      messages.trajectories.map((t) => t.params));
+    const fields = [];
+    for (const goalEncoding of ['packed', 'messages']) {
+      await assert.rejects(client.generate([GOALS[0], { x: 5, y: NaN, theta: 0 }],
+        { numSamples: S, goalEncoding }), (e) => {
+        assert.ok(e instanceof TrajgenError);
+        assert.equal(e.code, status.INVALID_ARGUMENT);
+        fields.push([e.field, e.details]);
+        return true;
+      });
+    }
+    assert.equal(fields[0][0], 'goals[1].y');
+    assert.deepEqual(fields[0], fields[1]);
+  });
+
   test('generate: shapes, finite values, endpoint within the reported endpoint error', async () => {
     const res = await client.generate(GOALS, { numSamples: S, requestId: 42 });
     assert.equal(res.requestId, 42);

@@ -44,6 +44,7 @@ test('generateRequest maps options to proto fields', () => {
   const req = generateRequest([{ x: 1, y: 2, theta: 0.5, kappaF: 0.2 }, [3, 4, 0.1, 0.3]], {
     numSamples: 0, jacobians: true, refineSteps: 2, timeoutMs: 100, priority: 'bulk',
     requestId: 9, statesEncoding: 'float32', vehicle: { wheelbase: 0.5, maxSteeringAngle: 0.3 },
+    goalEncoding: 'messages',
   });
   assert.deepEqual(req, {
     goals: [{ x: 1, y: 2, theta: 0.5, kappa0: 0, kappa_f: 0.2 },
@@ -52,10 +53,26 @@ test('generateRequest maps options to proto fields', () => {
     priority: 'PRIORITY_BULK', request_id: 9, states_encoding: 'STATES_ENCODING_FLOAT32_LE',
     vehicle: { wheelbase_m: 0.5, max_steering_angle_rad: 0.3 },
   });
-  assert.deepEqual(generateRequest([[1, 2, 3]]), { goals: [{ x: 1, y: 2, theta: 3, kappa0: 0,
-    kappa_f: 0 }] });
+  assert.deepEqual(generateRequest([[1, 2, 3]], { goalEncoding: 'messages' }),
+    { goals: [{ x: 1, y: 2, theta: 3, kappa0: 0, kappa_f: 0 }] });
   assert.throws(() => generateRequest('nope'), TypeError);
   assert.throws(() => generateRequest([null]), /goals\[0\]/);
+  assert.throws(() => generateRequest([[1, 2, 3]], { goalEncoding: 'json' }), /goalEncoding/);
+});
+
+test('goals are packed by default: little-endian float64, five a goal', () => {
+  const req = generateRequest([{ x: 1, y: 2, theta: 0.5, kappaF: 0.2 }, [3, 4, 0.1, 0.3]]);
+  assert.deepEqual(Object.keys(req), ['goals_float64_le']);
+  const bytes = req.goals_float64_le;
+  assert.equal(bytes.length, 80);
+  const view = new DataView(bytes.buffer, bytes.byteOffset, bytes.byteLength);
+  const values = Array.from({ length: 10 }, (_, i) => view.getFloat64(8 * i, true));
+  assert.deepEqual(values, [1, 2, 0.5, 0, 0.2, 3, 4, 0.1, 0.3, 0]);
+  const pkg = loadTrajgenPackage();
+  const { requestSerialize, requestDeserialize } = pkg.TrajectoryService.service.Generate;
+  const back = requestDeserialize(requestSerialize(req));
+  assert.deepEqual(Buffer.from(back.goals_float64_le), bytes);
+  assert.deepEqual(back.goals, []);
 });
 
 test('num_samples 0 (proto3 optional) is encoded as present', () => {

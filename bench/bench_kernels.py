@@ -6,10 +6,11 @@ planner that calls them), builds each copy's `service/trajgen/native/kernels.cc`
 setup.py's compiler flags, and times
 `Planner.run_bucket` on set P (500 noisy goals, the 512 bucket; params only, params + 100 states,
 and with Jacobians), and the same calls on the first 100 goals of each set (a part-filled 512
-bucket, padded with copies of the last goal) in child processes that take turns, PAIRS pairs in alternating order, so both
-builds see the same machine. Each child runs the three calls round-robin in blocks; a build's
-figure is the median over its children of their median call. The children also return the params
-of one goal set, so the table says how far the two builds' results differ.
+bucket, padded with copies of the last goal), in child processes that take turns, PAIRS pairs in
+alternating order, so both builds see the same machine. Each child runs the six calls round-robin
+in blocks; a build's figure is the median over its children of their median call. The children
+also return the params of one goal set, so the table says how far the two builds' results
+differ.
 
 With `--isa x86-64-v3` both builds leave out their AVX-512 clones (the `TRAJGEN_CLONES` list
 without x86-64-v4), which times the AVX2 code on a machine that has AVX-512.

@@ -409,9 +409,10 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
     return SizeError("irbfn: buffer sizes do not match the attributes");
   using T = ffi::NativeType<DT>;
   const auto per = static_cast<size_t>(per_row);
-  const size_t computed = RowsToCompute(
-      rows, {{xn.untyped_data(), static_cast<size_t>(inputs) * sizeof(T)},
-             {regions.untyped_data(), per * sizeof(int32_t)}, {gamma.untyped_data(), per * sizeof(T)}});
+  const RowBytes xn_rows{xn.untyped_data(), static_cast<size_t>(inputs) * sizeof(T)};
+  const RowBytes region_rows{regions.untyped_data(), per * sizeof(int32_t)};
+  const size_t computed =
+      RowsToCompute(rows, {xn_rows, region_rows, {gamma.untyped_data(), per * sizeof(T)}});
   Net s{xn.untyped_data(), regions.typed_data(), gamma.untyped_data(),
         scaled_centres.untyped_data(),
         inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),

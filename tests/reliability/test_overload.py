@@ -20,7 +20,11 @@ from .server import SmallServer
 
 pytestmark = pytest.mark.timeout(180)
 
-GOALS_PER_REQUEST = 64
+# Enough goals that the planner, not the transport, bounds the capacity: with 64, the native kernels
+# made the planner so fast that twice the capacity (1,800-2,200 gRPC requests/s) overloaded the
+# transports' own work on the 2 cores, and rejections waited 170-300 ms behind it
+# (docs/reliability.md). The scenario is an overload of the planner.
+GOALS_PER_REQUEST = 256
 DEADLINE_S = 1.0
 IN_FLIGHT = 32
 WORKERS = 24  # closed-loop callers that measure capacity

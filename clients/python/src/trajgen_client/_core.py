@@ -233,7 +233,7 @@ def generate_operation(goals: Any, *, num_samples: int, jacobians: bool, refine_
                        vehicle: Vehicle | None, speed_profile: SpeedProfile | None,
                        timeout_ms: float | None, priority: Priority | None,
                        default_timeout_s: float,
-                       packed_goals: bool = False) -> Operation[GenerateResult]:
+                       packed_goals: bool) -> Operation[GenerateResult]:
     """POST /v1/trajectories:generate (JSON in, protobuf out) and Generate (float32 states and
     controls; the goals packed into one bytes field when `packed_goals`)."""
     rows = goal_rows(goals)

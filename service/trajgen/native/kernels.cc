@@ -337,8 +337,9 @@ void Parallel(ffi::ThreadPool& pool, int64_t total, int64_t min_per_task, F fn) 
 // writes 0 for the others; region indices are checked. The kept pairs are counting-sorted by
 // region first (see NetRangeBody) and shared with the pool when there are 2 * min_per_task.
 template <ffi::DataType DT>
-ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s, const ffi::NativeType<DT>* g,
-                         double skip_below, int64_t min_per_task) {
+TRAJGEN_INLINE ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s,
+                                        const ffi::NativeType<DT>* g, double skip_below,
+                                        int64_t min_per_task) {
   using T = ffi::NativeType<DT>;
   const size_t rows = static_cast<size_t>(s.rows), pairs = rows * s.per_row;
   const int64_t per_row = s.per_row, outputs = s.outputs, inputs = s.inputs;
@@ -350,8 +351,10 @@ ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s, const ffi::NativeT
   // zeros are written first, for every pair; the kept pairs' values overwrite them.
   std::fill(o, o + pairs * outputs, T(0));
   if (jv != nullptr) std::fill(jv, jv + pairs * outputs * inputs, T(0));
-  std::vector<uint8_t> keep(pairs);
-  std::vector<int64_t> start(num_regions + 1, 0);
+  // The kept pairs in row order: every pair is written, and the count advances by whether it
+  // is kept (a select or a branch on it would be mispredicted on every other pair).
+  std::vector<int64_t> kept_pairs(pairs + 1);
+  int64_t kept = 0;
   for (size_t row = 0; row < rows; ++row) {
     T largest = T(0);
     for (int64_t p = 0; p < per_row; ++p) largest = std::max(largest, g[row * per_row + p]);
@@ -362,18 +365,18 @@ ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s, const ffi::NativeT
       if (r < 0 || r >= num_regions)
         return SizeError(("irbfn: region index " + std::to_string(r) + " outside [0, " +
                           std::to_string(num_regions) + ")").c_str());
-      keep[i] = !(g[i] < floor);  // NaN gamma: evaluated (and NaN comes out)
-      start[r + 1] += keep[i];
+      kept_pairs[kept] = static_cast<int64_t>(i);
+      kept += !(g[i] < floor);  // NaN gamma: evaluated (and NaN comes out)
     }
   }
+  // Then counting-sorted by region.
+  std::vector<int64_t> start(num_regions + 1, 0);
+  for (int64_t at = 0; at < kept; ++at) ++start[s.regions[kept_pairs[at]] + 1];
   for (int64_t r = 0; r < num_regions; ++r) start[r + 1] += start[r];
-  const int64_t kept = start[num_regions];
-  // A skipped pair is written to the slot after the last, which nothing reads.
-  std::vector<int64_t> order(kept + 1), next(start.begin(), start.end() - 1);
-  for (size_t i = 0; i < pairs; ++i) {
-    const int64_t r = s.regions[i];
-    order[keep[i] ? next[r] : kept] = static_cast<int64_t>(i);
-    next[r] += keep[i];
+  std::vector<int64_t> order(kept);
+  for (int64_t at = 0; at < kept; ++at) {
+    const int64_t i = kept_pairs[at];
+    order[start[s.regions[i]]++] = i;
   }
   Parallel(pool, kept, min_per_task, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
@@ -1032,6 +1035,12 @@ struct ExpTerms<double> {
   static constexpr double kLimit = 708.0;
 };
 
+// 1 / i! for i = 0 .. 14 (ExpTerms<double>::kTerms), in double.
+constexpr double kInverseFactorials[] = {
+    1.0, 1.0, 1.0 / 2, 1.0 / 6, 1.0 / 24, 1.0 / 120, 1.0 / 720, 1.0 / 5040, 1.0 / 40320,
+    1.0 / 362880, 1.0 / 3628800, 1.0 / 39916800, 1.0 / 479001600, 1.0 / 6227020800,
+    1.0 / 87178291200};
+
 template <typename T>
 TRAJGEN_INLINE T ExpPoly(T x) {
   using Bits = std::conditional_t<sizeof(T) == 4, int32_t, int64_t>;
@@ -1043,8 +1052,9 @@ TRAJGEN_INLINE T ExpPoly(T x) {
   x = x > ExpTerms<T>::kLimit ? ExpTerms<T>::kLimit : x;
   const T k = (x * log2e + kRound<T>) - kRound<T>;
   const T r = (x - k * ln2_hi) - k * ln2_lo;
-  T acc = T(1);
-  for (int i = ExpTerms<T>::kTerms; i >= 1; --i) acc = T(1) + acc * r / T(i);
+  // Horner in r with the coefficients 1 / i! (rounded to T once, when compiled)
+  T acc = T(kInverseFactorials[ExpTerms<T>::kTerms]);
+  for (int i = ExpTerms<T>::kTerms - 1; i >= 0; --i) acc = acc * r + T(kInverseFactorials[i]);
   const Bits bits = (static_cast<Bits>(k) + kBias) << kMantissa;
   T scale;
   std::memcpy(&scale, &bits, sizeof(T));
@@ -1067,10 +1077,11 @@ struct Grid {
 // Rows [begin, end): xn, the sigmoid arguments of every row's m cells (2 per cell, upper edge
 // then lower, split dims in order), and each split dim's first cell. bounds[j]: the cells' lower
 // bounds of split dim j and, after the last, the upper bound of the last cell (in T).
-template <typename T, int kJ, int kM>
+template <typename T, int kD, int kJ, int kM>
 TRAJGEN_INLINE void GridArguments(const Grid& grid, const std::vector<std::vector<T>>& bounds,
-                                  const T* goals, int64_t width, int64_t D, int64_t begin,
+                                  const T* goals, int64_t width, int64_t inputs, int64_t begin,
                                   int64_t end, int64_t edges, T* xn, T* args, int64_t* first) {
+  const int64_t D = kD ? kD : inputs;
   const int64_t J = kJ ? kJ : static_cast<int64_t>(grid.split_dims.size());
   T mean[kMaxInputs], scale[kMaxInputs], low[kMaxInputs], size[kMaxInputs];
   T two_zeta[kMaxInputs], half_m[kMaxInputs], last_first[kMaxInputs];
@@ -1116,8 +1127,122 @@ TRAJGEN_INLINE void SigmoidInPlace(T* a, int64_t count) {
   for (int64_t i = 0; i < count; ++i) a[i] = T(1) / (T(1) + ExpPoly<T>(-a[i]));
 }
 
-TRAJGEN_CLONES void SigmoidF32(float* a, int64_t count) { SigmoidInPlace<float>(a, count); }
-TRAJGEN_CLONES void SigmoidF64(double* a, int64_t count) { SigmoidInPlace<double>(a, count); }
+// GoalParamsImpl's checked inputs: n rows to compute of `rows` (the rest: copies of row n - 1),
+// the grid (strides[j]: split dim j's stride in the region index), and the network's tables.
+template <typename T>
+struct GoalRows {
+  const Grid& grid;
+  const std::vector<std::vector<T>>& bounds;
+  const std::vector<int64_t>& strides;
+  const T* goals;
+  int64_t goal_width, inputs, outputs, width, n;
+  size_t rows;
+  int64_t per_row, edges;
+  const void *scaled_centres, *inv_widths, *weights, *bias;
+  int64_t centres_per_region, num_regions;
+  double skip_below;
+  const int64_t* param_sources;
+  T* params;
+};
+
+// The rows' work, for a network shape known when compiled (kD inputs, kO outputs, kJ split dims
+// of kM neighbours: the default 4, 3, 3 and 2, whose loops over inputs, outputs, dims, cells and
+// pairs then unroll) or not (all 0).
+template <ffi::DataType DT, int kD, int kO, int kJ, int kM>
+TRAJGEN_INLINE ffi::Error GoalRowsBody(ffi::ThreadPool& pool,
+                                       const GoalRows<ffi::NativeType<DT>>& job) {
+  using T = ffi::NativeType<DT>;
+  constexpr bool kShaped = kJ > 0 && kM > 0;
+  const Grid& grid = job.grid;
+  const auto& neighbours = grid.neighbours;
+  const int64_t n = job.n, inputs = kD ? kD : job.inputs, outputs = kO ? kO : job.outputs;
+  const int64_t width = job.width;
+  const int64_t P = kShaped ? IntPow(kM, kJ) : job.per_row, E = kShaped ? 2 * kJ * kM : job.edges;
+  const size_t Jc = kShaped ? size_t(kJ) : grid.split_dims.size();
+  const auto m = static_cast<size_t>(n);
+  std::vector<T> xn(m * inputs), args(m * E), gamma(m * P), pair_out(m * P * outputs);
+  std::vector<int64_t> first(m * Jc);
+  std::vector<int32_t> regions(m * P);
+  GridArguments<T, kD, kJ, kM>(grid, job.bounds, job.goals, job.goal_width, inputs, 0, n, E,
+                           xn.data(), args.data(), first.data());
+  SigmoidInPlace<T>(args.data(), n * E);
+  // The block's pairs, row-major with the last split dim fastest: pair p's region is the
+  // row's first region plus region_offset[p], and its factor for split dim j is the weight of
+  // cell cell_of(p, j) of that dim's m, at cell_at[j] + cell in the row's weights.
+  std::vector<int64_t> region_offset(P, 0), cell_table(P * Jc), cell_at(Jc, 0);
+  for (size_t j = 1; j < Jc; ++j) cell_at[j] = cell_at[j - 1] + neighbours[j - 1];
+  for (int64_t p = 0; p < P; ++p) {
+    int64_t rest = p;
+    for (size_t j = Jc; j-- > 0;) {
+      cell_table[p * Jc + j] = rest % neighbours[j];
+      rest /= neighbours[j];
+      region_offset[p] += cell_table[p * Jc + j] * job.strides[j];
+    }
+  }
+  const auto cell_of = [&](int64_t p, size_t j) -> int64_t {
+    if constexpr (kShaped) return (p / IntPow(kM, kJ - 1 - int(j))) % kM;
+    return cell_table[p * Jc + j];
+  };
+  // Each cell's weight (its two sigmoids' product, as _interval_weight), then gamma multiplied
+  // in the JAX form's order: 1 times the split dims' weights, first to last.
+  std::vector<T> cell_weight(E / 2);
+  for (int64_t row = 0; row < n; ++row) {
+    const T* sig = args.data() + row * E;
+    for (int64_t c = 0; c < E / 2; ++c) cell_weight[c] = sig[2 * c] * sig[2 * c + 1];
+    int64_t base = 0;
+    for (size_t j = 0; j < Jc; ++j) base += first[row * Jc + j] * job.strides[j];
+    for (int64_t p = 0; p < P; ++p) {
+      T g = T(1);
+      for (size_t j = 0; j < Jc; ++j)
+        g = g * cell_weight[(kShaped ? int64_t(j) * kM : cell_at[j]) + cell_of(p, j)];
+      regions[row * P + p] = static_cast<int32_t>(base + region_offset[p]);
+      gamma[row * P + p] = g;
+    }
+  }
+  Net s{xn.data(), regions.data(), gamma.data(), job.scaled_centres, job.inv_widths,
+        job.weights, job.bias, pair_out.data(), nullptr, n, P, inputs, outputs,
+        job.centres_per_region, job.num_regions};
+  // Shared with the pool only from about 2,000 rows on: on the 2-core machine of
+  // docs/benchmarks.md handing half of a 512-row batch (about 1,900 kept pairs) to the pool
+  // made the median call slower (0.20 ms against 0.17 ms alone), the thread's wake-up costing
+  // more than the half it computes.
+  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), job.skip_below, 4096);
+  if (error.failure()) return error;
+  const T* g = job.goals;
+  T* out = job.params;
+  T y[kMaxInputs], scale[kMaxInputs], mean[kMaxInputs];
+  for (int64_t q = 0; q < outputs; ++q) {
+    scale[q] = T(grid.output_scale[q]);
+    mean[q] = T(grid.output_mean[q]);
+  }
+  for (int64_t row = 0; row < n; ++row) {
+    for (int64_t q = 0; q < outputs; ++q) {
+      T acc = T(0);
+      for (int64_t p = 0; p < P; ++p)
+        acc += gamma[row * P + p] * pair_out[(row * P + p) * outputs + q];
+      y[q] = acc * scale[q] + mean[q];
+    }
+    for (int64_t q = 0; q < width; ++q) {
+      const int64_t source = job.param_sources[q];
+      out[row * width + q] = source >= 0 ? y[source] : g[row * job.goal_width - 1 - source];
+    }
+  }
+  CopyTrailing(out, static_cast<size_t>(width), static_cast<size_t>(n), job.rows);
+  return ffi::Error::Success();
+}
+
+// GoalRowsBody per instruction set, like the hot loops (its row loops, scalar in the default
+// build's x86-64 baseline, cost half as much as the pairs in it did).
+TRAJGEN_CLONES ffi::Error GoalRowsF32(ffi::ThreadPool& pool, const GoalRows<float>& job,
+                                      bool default_shape) {
+  return default_shape ? GoalRowsBody<ffi::F32, 4, 3, 3, 2>(pool, job)
+                       : GoalRowsBody<ffi::F32, 0, 0, 0, 0>(pool, job);
+}
+TRAJGEN_CLONES ffi::Error GoalRowsF64(ffi::ThreadPool& pool, const GoalRows<double>& job,
+                                      bool default_shape) {
+  return default_shape ? GoalRowsBody<ffi::F64, 4, 3, 3, 2>(pool, job)
+                       : GoalRowsBody<ffi::F64, 0, 0, 0, 0>(pool, job);
+}
 
 template <ffi::DataType DT>
 ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals,
@@ -1179,88 +1304,18 @@ ffi::Error GoalParamsImpl(ffi::ThreadPool pool, ffi::Buffer<DT> goals,
   for (size_t j = 0; j < J; ++j)
     for (int64_t c = 0; c <= num_cells[j]; ++c)
       bounds[j].push_back(T(region_low[j] + static_cast<double>(c) * region_size[j]));
-  // The rows' work, for split dims and neighbours known when compiled (kJ, kM: the default
-  // grid's 3 dims of 2, whose loops over dims, cells and pairs then unroll) or not (0, 0).
-  auto rows_of_shape = [&](auto split_dims_c, auto neighbours_c) -> ffi::Error {
-    constexpr int kJ = decltype(split_dims_c)::value, kM = decltype(neighbours_c)::value;
-    constexpr bool kShaped = kJ > 0 && kM > 0;
-    const int64_t P = kShaped ? IntPow(kM, kJ) : per_row, E = kShaped ? 2 * kJ * kM : edges;
-    const size_t Jc = kShaped ? size_t(kJ) : J;
-    const auto m = static_cast<size_t>(n);
-    std::vector<T> xn(m * inputs), args(m * E), gamma(m * P), pair_out(m * P * outputs);
-    std::vector<int64_t> first(m * Jc);
-    std::vector<int32_t> regions(m * P);
-    GridArguments<T, kJ, kM>(grid, bounds, goals.typed_data(), goal_width, inputs, 0, n, E,
-                             xn.data(), args.data(), first.data());
-    if constexpr (DT == ffi::F32) {
-      SigmoidF32(args.data(), n * E);
-    } else {
-      SigmoidF64(args.data(), n * E);
-    }
-    // The block's pairs, row-major with the last split dim fastest: pair p's region is the
-    // row's first region plus region_offset[p], and its factor for split dim j is the weight of
-    // cell cell_of(p, j) of that dim's m, at cell_at[j] + cell in the row's weights.
-    std::vector<int64_t> region_offset(P, 0), cell_table(P * Jc), cell_at(Jc, 0);
-    for (size_t j = 1; j < Jc; ++j) cell_at[j] = cell_at[j - 1] + neighbours[j - 1];
-    for (int64_t p = 0; p < P; ++p) {
-      int64_t rest = p;
-      for (size_t j = Jc; j-- > 0;) {
-        cell_table[p * Jc + j] = rest % neighbours[j];
-        rest /= neighbours[j];
-        region_offset[p] += cell_table[p * Jc + j] * strides[j];
-      }
-    }
-    const auto cell_of = [&](int64_t p, size_t j) -> int64_t {
-      if constexpr (kShaped) return (p / IntPow(kM, kJ - 1 - int(j))) % kM;
-      return cell_table[p * Jc + j];
-    };
-    // Each cell's weight (its two sigmoids' product, as _interval_weight), then gamma multiplied
-    // in the JAX form's order: 1 times the split dims' weights, first to last.
-    std::vector<T> cell_weight(E / 2);
-    for (int64_t row = 0; row < n; ++row) {
-      const T* sig = args.data() + row * E;
-      for (int64_t c = 0; c < E / 2; ++c) cell_weight[c] = sig[2 * c] * sig[2 * c + 1];
-      int64_t base = 0;
-      for (size_t j = 0; j < Jc; ++j) base += first[row * Jc + j] * strides[j];
-      for (int64_t p = 0; p < P; ++p) {
-        T g = T(1);
-        for (size_t j = 0; j < Jc; ++j)
-          g = g * cell_weight[(kShaped ? int64_t(j) * kM : cell_at[j]) + cell_of(p, j)];
-        regions[row * P + p] = static_cast<int32_t>(base + region_offset[p]);
-        gamma[row * P + p] = g;
-      }
-    }
-    Net s{xn.data(), regions.data(), gamma.data(), scaled_centres.untyped_data(),
-          inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
-          pair_out.data(), nullptr, n, P, inputs, outputs, centres_per_region, num_regions};
-    // Shared with the pool only from about 2,000 rows on: on the 2-core machine of
-    // docs/benchmarks.md handing half of a 512-row batch (about 1,900 kept pairs) to the pool
-    // made the median call slower (0.20 ms against 0.17 ms alone), the thread's wake-up costing
-    // more than the half it computes.
-    ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), skip_below, 4096);
-    if (error.failure()) return error;
-    const T* g = goals.typed_data();
-    T* out = params->typed_data();
-    T y[kMaxInputs];
-    for (int64_t row = 0; row < n; ++row) {
-      for (int64_t q = 0; q < outputs; ++q) {
-        T acc = T(0);
-        for (int64_t p = 0; p < P; ++p)
-          acc += gamma[row * P + p] * pair_out[(row * P + p) * outputs + q];
-        y[q] = acc * T(output_scale[q]) + T(output_mean[q]);
-      }
-      for (int64_t q = 0; q < width; ++q)
-        out[row * width + q] = param_sources[q] >= 0 ? y[param_sources[q]]
-                                                     : g[row * goal_width - 1 - param_sources[q]];
-    }
-    CopyTrailing(out, static_cast<size_t>(width), static_cast<size_t>(n), rows);
-    return ffi::Error::Success();
-  };
-  bool default_grid = J == 3;
-  for (size_t j = 0; j < J; ++j) default_grid = default_grid && neighbours[j] == 2;
-  if (default_grid)
-    return rows_of_shape(std::integral_constant<int, 3>{}, std::integral_constant<int, 2>{});
-  return rows_of_shape(std::integral_constant<int, 0>{}, std::integral_constant<int, 0>{});
+  const GoalRows<T> job{grid, bounds, strides, goals.typed_data(), goal_width, inputs, outputs,
+                        width, n, rows, per_row, edges, scaled_centres.untyped_data(),
+                        inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
+                        centres_per_region, num_regions, skip_below, param_sources.begin(),
+                        params->typed_data()};
+  bool default_shape = inputs == 4 && outputs == 3 && J == 3;
+  for (size_t j = 0; j < J; ++j) default_shape = default_shape && neighbours[j] == 2;
+  if constexpr (DT == ffi::F32) {
+    return GoalRowsF32(pool, job, default_shape);
+  } else {
+    return GoalRowsF64(pool, job, default_shape);
+  }
 }
 
 }  // namespace

@@ -1202,11 +1202,13 @@ TRAJGEN_INLINE ffi::Error GoalRowsBody(ffi::ThreadPool& pool,
   Net s{xn.data(), regions.data(), gamma.data(), job.scaled_centres, job.inv_widths,
         job.weights, job.bias, pair_out.data(), nullptr, n, P, inputs, outputs,
         job.centres_per_region, job.num_regions};
-  // Shared with the pool only from about 2,000 rows on: on the 2-core machine of
-  // docs/benchmarks.md handing half of a 512-row batch (about 1,900 kept pairs) to the pool
-  // made the median call slower (0.20 ms against 0.17 ms alone), the thread's wake-up costing
-  // more than the half it computes.
-  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), job.skip_below, 4096);
+  // Shared with the pool from 1,024 kept pairs on (about 280 goals of set P). On the 2-core
+  // machine of docs/benchmarks.md the params-only call of set P's 500 goals (about 1,800 kept
+  // pairs) took 0.225 ms shared against 0.247 ms alone, and with 100 states 0.34 against
+  // 0.40 ms: the pool's thread, awake, then takes its half of the sampler at once (alternating
+  // processes, 2026-12-22; an earlier build, with scalar row loops around the pairs, had been
+  // slower shared).
+  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), job.skip_below, 512);
   if (error.failure()) return error;
   const T* g = job.goals;
   T* out = job.params;

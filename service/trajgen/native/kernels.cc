@@ -421,7 +421,10 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
         inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
         out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
         static_cast<int64_t>(computed), per_row, inputs, outputs, centres_per_region, num_regions};
-  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.typed_data(), skip_below, 1024);
+  // Shared with the pool from 1,024 kept pairs on, as in GoalRowsBody: the Jacobian call of set
+  // P's 500 goals (about 1,800 pairs) took 1.00 ms shared against 1.16 ms alone on
+  // docs/benchmarks.md's machine (alternating processes, 2026-12-22).
+  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.typed_data(), skip_below, 512);
   if (error.failure()) return error;
   const size_t values = per * static_cast<size_t>(outputs);
   CopyTrailing(out->typed_data(), values, computed, rows);
@@ -628,21 +631,21 @@ TRAJGEN_INLINE void SpiralBlock(const Spiral& s, const SinCosConstants<T>& kc, i
         d[15 * L] = b0; d[16 * L] = b1; d[17 * L] = b2; d[18 * L] = b3; d[19 * L] = T(0);
       }
     }
-    if constexpr (kChain) {  // d times the chain, in place, in the order of chain_jacobians
+    // d times the chain, in place, in the order of chain_jacobians: each row of d loaded once,
+    // then its five products stored over it (through a copy, the Jacobian call was 8 % slower)
+    if constexpr (kChain) {
       T* d = row + 5 * L;
       for (int r = 0; r < 4; ++r) {
-        T out[5][L];
-        for (int k = 0; k < 5; ++k) {
 #pragma omp simd
-          for (int l = 0; l < L; ++l) {
-            T acc = d[(r * 5) * L + l] * chain[k][l];
-            for (int j = 1; j < 5; ++j) acc += d[(r * 5 + j) * L + l] * chain[j * 5 + k][l];
-            out[k][l] = acc;
-          }
+        for (int l = 0; l < L; ++l) {
+          const T d0 = d[(r * 5) * L + l], d1 = d[(r * 5 + 1) * L + l];
+          const T d2 = d[(r * 5 + 2) * L + l], d3 = d[(r * 5 + 3) * L + l];
+          const T d4 = d[(r * 5 + 4) * L + l];
+          for (int k = 0; k < 5; ++k)
+            d[(r * 5 + k) * L + l] = d0 * chain[k][l] + d1 * chain[5 + k][l] +
+                                     d2 * chain[10 + k][l] + d3 * chain[15 + k][l] +
+                                     d4 * chain[20 + k][l];
         }
-        for (int k = 0; k < 5; ++k)
-#pragma omp simd
-          for (int l = 0; l < L; ++l) d[(r * 5 + k) * L + l] = out[k][l];
       }
     }
   };

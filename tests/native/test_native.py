@@ -158,6 +158,9 @@ def test_network_errors_are_reported_not_read_out_of_bounds(model):
     regions = jnp.array([[0] * 8, [5] * 8, [config.num_regions] * 8], jnp.int32)
     with pytest.raises(Exception, match="region index 1100 outside"):
         jax.block_until_ready(native.region_outputs(xn, regions, jnp.ones(regions.shape), tables))
+    with pytest.raises(Exception, match="region index -3 outside"):
+        jax.block_until_ready(native.region_outputs(xn, regions.at[1, 6].set(-3),
+                                                    jnp.ones(regions.shape), tables))
     short = tables._replace(bias=tables.bias[:-1])
     with pytest.raises(Exception, match="buffer sizes do not match"):
         jax.block_until_ready(native.region_outputs(xn, regions[:2], jnp.ones((2, 8)), short))

@@ -351,6 +351,19 @@ TRAJGEN_INLINE ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s,
   // zeros are written first, for every pair; the kept pairs' values overwrite them.
   std::fill(o, o + pairs * outputs, T(0));
   if (jv != nullptr) std::fill(jv, jv + pairs * outputs * inputs, T(0));
+  // The region indices, checked in one pass that vectorises (their least and largest).
+  int32_t least = 0, largest_region = 0;
+  for (size_t i = 0; i < pairs; ++i) {
+    least = std::min(least, s.regions[i]);
+    largest_region = std::max(largest_region, s.regions[i]);
+  }
+  if (least < 0 || largest_region >= num_regions) {
+    const int32_t* bad = std::find_if(s.regions, s.regions + pairs, [&](int32_t r) {
+      return r < 0 || r >= num_regions;
+    });
+    return SizeError(("irbfn: region index " + std::to_string(*bad) + " outside [0, " +
+                      std::to_string(num_regions) + ")").c_str());
+  }
   // The kept pairs in row order: every pair is written, and the count advances by whether it
   // is kept (a select or a branch on it would be mispredicted on every other pair).
   std::vector<int64_t> kept_pairs(pairs + 1);
@@ -361,10 +374,6 @@ TRAJGEN_INLINE ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s,
     const T floor = static_cast<T>(skip_below) * largest;
     for (int64_t p = 0; p < per_row; ++p) {
       const size_t i = row * per_row + p;
-      const int64_t r = s.regions[i];
-      if (r < 0 || r >= num_regions)
-        return SizeError(("irbfn: region index " + std::to_string(r) + " outside [0, " +
-                          std::to_string(num_regions) + ")").c_str());
       kept_pairs[kept] = static_cast<int64_t>(i);
       kept += !(g[i] < floor);  // NaN gamma: evaluated (and NaN comes out)
     }

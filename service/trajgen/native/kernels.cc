@@ -333,13 +333,20 @@ void Parallel(ffi::ThreadPool& pool, int64_t total, int64_t min_per_task, F fn) 
   shared->finished.wait(lock, [&] { return shared->done == chunks; });
 }
 
+// A batch's kept pairs are shared with the pool from 2 * kMinPairsPerTask on (about 280 goals
+// of set P). On the 2-core machine of docs/benchmarks.md, with set P's 500 goals (about 1,800
+// kept pairs), the params-only call took 0.225 ms shared against 0.247 ms alone, with 100
+// states 0.34 against 0.40 ms (the pool's thread, awake, then takes its half of the sampler at
+// once), and the Jacobian call 1.00 against 1.16 ms (alternating processes, 2026-12-22; a build
+// with scalar row loops around the pairs had been slower shared).
+constexpr int64_t kMinPairsPerTask = 512;
+
 // Evaluates the pairs of s whose gamma is not below skip_below times their row's largest, and
 // writes 0 for the others; region indices are checked. The kept pairs are counting-sorted by
-// region first (see NetRangeBody) and shared with the pool when there are 2 * min_per_task.
+// region first (see NetRangeBody) and shared with the pool (kMinPairsPerTask).
 template <ffi::DataType DT>
 TRAJGEN_INLINE ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s,
-                                        const ffi::NativeType<DT>* g, double skip_below,
-                                        int64_t min_per_task) {
+                                        const ffi::NativeType<DT>* g, double skip_below) {
   using T = ffi::NativeType<DT>;
   const size_t rows = static_cast<size_t>(s.rows), pairs = rows * s.per_row;
   const int64_t per_row = s.per_row, outputs = s.outputs, inputs = s.inputs;
@@ -387,7 +394,7 @@ TRAJGEN_INLINE ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s,
     const int64_t i = kept_pairs[at];
     order[start[s.regions[i]]++] = i;
   }
-  Parallel(pool, kept, min_per_task, [&](int64_t begin, int64_t end) {
+  Parallel(pool, kept, kMinPairsPerTask, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
       NetRangeF32(s, order.data(), begin, end);
     } else {
@@ -430,10 +437,7 @@ ffi::Error NetImpl(ffi::ThreadPool pool, ffi::Buffer<DT> xn, ffi::Buffer<ffi::S3
         inv_widths.untyped_data(), weights.untyped_data(), bias.untyped_data(),
         out->untyped_data(), jac != nullptr ? (*jac)->untyped_data() : nullptr,
         static_cast<int64_t>(computed), per_row, inputs, outputs, centres_per_region, num_regions};
-  // Shared with the pool from 1,024 kept pairs on, as in GoalRowsBody: the Jacobian call of set
-  // P's 500 goals (about 1,800 pairs) took 1.00 ms shared against 1.16 ms alone on
-  // docs/benchmarks.md's machine (alternating processes, 2026-12-22).
-  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.typed_data(), skip_below, 512);
+  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.typed_data(), skip_below);
   if (error.failure()) return error;
   const size_t values = per * static_cast<size_t>(outputs);
   CopyTrailing(out->typed_data(), values, computed, rows);
@@ -1214,13 +1218,7 @@ TRAJGEN_INLINE ffi::Error GoalRowsBody(ffi::ThreadPool& pool,
   Net s{xn.data(), regions.data(), gamma.data(), job.scaled_centres, job.inv_widths,
         job.weights, job.bias, pair_out.data(), nullptr, n, P, inputs, outputs,
         job.centres_per_region, job.num_regions};
-  // Shared with the pool from 1,024 kept pairs on (about 280 goals of set P). On the 2-core
-  // machine of docs/benchmarks.md the params-only call of set P's 500 goals (about 1,800 kept
-  // pairs) took 0.225 ms shared against 0.247 ms alone, and with 100 states 0.34 against
-  // 0.40 ms: the pool's thread, awake, then takes its half of the sampler at once (alternating
-  // processes, 2026-12-22; an earlier build, with scalar row loops around the pairs, had been
-  // slower shared).
-  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), job.skip_below, 512);
+  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), job.skip_below);
   if (error.failure()) return error;
   const T* g = job.goals;
   T* out = job.params;

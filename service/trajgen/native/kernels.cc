@@ -1180,7 +1180,7 @@ TRAJGEN_INLINE ffi::Error GoalRowsBody(ffi::ThreadPool& pool,
   std::vector<int64_t> first(m * Jc);
   std::vector<int32_t> regions(m * P);
   GridArguments<T, kD, kJ, kM>(grid, job.bounds, job.goals, job.goal_width, inputs, 0, n, E,
-                           xn.data(), args.data(), first.data());
+                               xn.data(), args.data(), first.data());
   SigmoidInPlace<T>(args.data(), n * E);
   // The block's pairs, row-major with the last split dim fastest: pair p's region is the
   // row's first region plus region_offset[p], and its factor for split dim j is the weight of
@@ -1243,8 +1243,8 @@ TRAJGEN_INLINE ffi::Error GoalRowsBody(ffi::ThreadPool& pool,
   return ffi::Error::Success();
 }
 
-// GoalRowsBody per instruction set, like the hot loops (its row loops, scalar in the default
-// build's x86-64 baseline, cost half as much as the pairs in it did).
+// GoalRowsBody per instruction set, like the hot loops: compiled for the x86-64 baseline only,
+// its row loops around the pairs had cost half as much as the pairs.
 TRAJGEN_CLONES ffi::Error GoalRowsF32(ffi::ThreadPool& pool, const GoalRows<float>& job,
                                       bool default_shape) {
   return default_shape ? GoalRowsBody<ffi::F32, 4, 3, 3, 2>(pool, job)

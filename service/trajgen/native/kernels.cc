@@ -333,13 +333,14 @@ void Parallel(ffi::ThreadPool& pool, int64_t total, int64_t min_per_task, F fn) 
   shared->finished.wait(lock, [&] { return shared->done == chunks; });
 }
 
-// A batch's kept pairs are shared with the pool from 2 * kMinPairsPerTask on (about 280 goals
-// of set P). On the 2-core machine of docs/benchmarks.md, with set P's 500 goals (about 1,800
-// kept pairs), the params-only call took 0.225 ms shared against 0.247 ms alone, with 100
-// states 0.34 against 0.40 ms (the pool's thread, awake, then takes its half of the sampler at
-// once), and the Jacobian call 1.00 against 1.16 ms (alternating processes, 2026-12-22; a build
-// with scalar row loops around the pairs had been slower shared).
-constexpr int64_t kMinPairsPerTask = 512;
+// A batch's kept pairs are shared with the pool from 2 * kMinPairsPerTask on (about 1,100 goals
+// of set P). Set P's 500 goals (about 1,800 kept pairs) are not: on the 2-core VM of
+// docs/benchmarks.md, shared from 1,024 pairs, their params-only call took 0.225 ms against
+// 0.247 ms alone while the VM was quiet (with 100 states 0.34 against 0.40 ms, the Jacobian call
+// 1.00 against 1.16 ms), but 0.31-0.38 against 0.28-0.30 ms in a slow phase of it, the pool's
+// thread then waiting for a CPU (alternating processes, 2026-12-22). That call is the planner's
+// raw-network benchmark, whose target had the least margin.
+constexpr int64_t kMinPairsPerTask = 2048;
 
 // Evaluates the pairs of s whose gamma is not below skip_below times their row's largest, and
 // writes 0 for the others; region indices are checked. The kept pairs are counting-sorted by

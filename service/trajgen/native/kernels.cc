@@ -372,9 +372,9 @@ TRAJGEN_INLINE ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s,
     return SizeError(("irbfn: region index " + std::to_string(*bad) + " outside [0, " +
                       std::to_string(num_regions) + ")").c_str());
   }
-  // The kept pairs in row order: every pair is written, and the count advances by whether it
-  // is kept (a select or a branch on it would be mispredicted on every other pair).
-  std::vector<int64_t> kept_pairs(pairs + 1);
+  // The kept pairs in row order, branch-free too: every pair is written (at or after the kept
+  // ones so far), and the count advances by whether it is kept.
+  std::vector<int64_t> kept_pairs(pairs);
   int64_t kept = 0;
   for (size_t row = 0; row < rows; ++row) {
     T largest = T(0);

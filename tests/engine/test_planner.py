@@ -9,7 +9,16 @@ import pytest
 
 from tests.helpers import reference_endpoint_batch
 from trajgen import InvalidRequest, VehicleProfile
-from trajgen.engine.planner import Plan, Planner, Variant, build_plan_fn
+from trajgen.core.profile import Kind
+from trajgen.engine.controls import SpeedProfile, columns_for, widen
+from trajgen.engine.planner import (
+    PACKED_MAX_ROW_VALUES,
+    Plan,
+    Planner,
+    Variant,
+    build_packed_plan_fn,
+    build_plan_fn,
+)
 from trajgen.limits import DEFAULT_VEHICLE, SERVING_TOLERANCE
 
 GOALS = np.array([
@@ -133,6 +142,42 @@ def test_equal_variants_share_a_function_and_outputs_come_in_plan_order(planner)
     for built in (plan, by_name):
         assert all(built._asdict()[name] is array for name, array in arrays.items())
         assert built.controls is None and built.jacobian_controls is None
+
+
+@pytest.mark.parametrize("variant", [
+    Variant(num_samples=0), Variant(num_samples=7), Variant(num_samples=7, jacobians=True),
+    Variant(num_samples=5, refine_steps=1, speed_profile=Kind.TRAPEZOIDAL),
+    Variant(num_samples=5, jacobians=True, speed_profile=Kind.LINEAR),
+], ids=["params", "states", "jacobians", "profile", "profile-jacobians"])
+def test_run_bucket_cuts_the_packed_outputs_into_the_plan_functions_arrays(planner, variant):
+    """run_bucket runs the packed function: its small outputs, concatenated per dtype, are cut
+    back into exactly the arrays (values, dtypes, shapes) of build_plan_fn's dict, in Plan order."""
+    rows = GOALS.astype(np.float32)
+    if variant.speed_profile:
+        speed_profile = (SpeedProfile("trapezoidal", v0=0.0, vf=0.5, a_max=1.0, v_max=2.0)
+                         if variant.speed_profile == Kind.TRAPEZOIDAL
+                         else SpeedProfile("linear", v0=1.0, vf=3.0))
+        columns = columns_for(speed_profile, max_lateral_accel=2.0)
+        rows = widen(rows, columns)
+    padded = np.concatenate([rows, np.repeat(rows[-1:], 4, axis=0)])  # the 8 bucket, as run_bucket
+    expected = {k: np.asarray(v)[:len(rows)]
+                for k, v in build_plan_fn(planner.config, variant)(planner.serving_weights,
+                                                                   padded).items()}
+    packed_fn, _ = build_packed_plan_fn(planner.config, variant, planner.serving_weights)
+    packed = packed_fn(planner.serving_weights, padded)
+    small = [k for k, v in expected.items() if np.prod(v.shape[1:]) <= PACKED_MAX_ROW_VALUES]
+    assert len(packed) == len(expected) - len(small) + len({expected[k].dtype for k in small})
+    arrays, size = planner.run_bucket(rows, variant)
+    assert size == 8
+    names = [k for k in Plan._fields if k in expected or k == "states"]
+    assert list(arrays) == names
+    for name in names:
+        got = arrays[name]
+        if name == "states" and not variant.num_samples:
+            assert got.shape == (len(rows), 0, 5)
+            continue
+        assert got.dtype == expected[name].dtype and got.shape == expected[name].shape, name
+        np.testing.assert_array_equal(got, expected[name], err_msg=name)
 
 
 @pytest.mark.parametrize("kwargs, field", [

@@ -275,6 +275,11 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
 
     Rows are goals `(B, 5)`, followed with a speed profile by its per-row numbers `(B, 6)`.
     """
+    return jax.jit(_plan_function(config, variant))
+
+
+def _plan_function(config: irbfn.IRBFNConfig, variant: Variant):
+    """`build_plan_fn`'s function, not jitted."""
     width = len(GOAL_COLUMNS)
 
     def plan(weights: irbfn.Params, rows: Array) -> dict[str, Array]:
@@ -330,7 +335,83 @@ def build_plan_fn(config: irbfn.IRBFNConfig, variant: Variant):
                                         out.get("jacobian_params")))
         return out
 
-    return jax.jit(plan)
+    return plan
+
+
+# Every output of a jitted function costs a CPU call a few microseconds (its buffer, its Array,
+# its copy to numpy): more than the work of the small ones. Outputs with at most this many values
+# a row leave `build_packed_plan_fn`'s function packed, one array per dtype.
+PACKED_MAX_ROW_VALUES = 16
+
+
+class _Cut(NamedTuple):
+    """Where `Planner.run_bucket` finds one output of a packed plan function.
+
+    Attributes:
+      name: the output's name (a Plan field).
+      array: the index of its array among the function's outputs; -1 for the states of a
+        variant without them (`(n, 0, 5)`, made by run_bucket: an output costs more).
+      columns: None (the whole array), an int (one column of a packed array: an output of one
+        value a row) or a slice (its columns).
+      row_shape: the shape of one row of the output, or None where the columns already have it.
+    """
+
+    name: str
+    array: int
+    columns: int | slice | None
+    row_shape: tuple[int, ...] | None
+
+
+def build_packed_plan_fn(config: irbfn.IRBFNConfig, variant: Variant,
+                         weights: irbfn.Params | native.NetTables):
+    """`build_plan_fn`'s function with its small outputs packed, what `Planner.run_bucket` runs.
+
+    The outputs with at most PACKED_MAX_ROW_VALUES values a row (params, endpoint_error, the
+    flags, ...) are concatenated per dtype into `(B, columns)` arrays; the others (states,
+    Jacobians, controls) are returned as they are.
+
+    Args:
+      weights: the serving weights, of which only the shapes are read.
+    Returns:
+      the jitted `(weights, rows (B, variant.row_width)) -> tuple of arrays`, and the `_Cut` of
+      every output in Plan's field order (with the empty states of a variant without them).
+    """
+    plan = _plan_function(config, variant)
+    shapes = jax.eval_shape(plan, weights,
+                            jax.ShapeDtypeStruct((1, variant.row_width), jnp.float32))
+    names = sorted(shapes, key=_plan_rank)
+    groups: list[list[str]] = []  # the names of each returned array
+    packed_of: dict[Any, list[str]] = {}  # dtype -> its small outputs
+    for name in names:
+        if int(np.prod(shapes[name].shape[1:])) <= PACKED_MAX_ROW_VALUES:
+            if shapes[name].dtype not in packed_of:
+                packed_of[shapes[name].dtype] = []
+                groups.append(packed_of[shapes[name].dtype])
+            packed_of[shapes[name].dtype].append(name)
+        else:
+            groups.append([name])
+    cuts = [] if variant.num_samples else [_Cut("states", -1, None, (0, len(STATE_COLUMNS)))]
+    for index, members in enumerate(groups):
+        start = 0
+        for name in members:
+            row_shape = shapes[name].shape[1:]
+            size = int(np.prod(row_shape))
+            if len(members) == 1:
+                cuts.append(_Cut(name, index, None, None))
+            elif not row_shape:
+                cuts.append(_Cut(name, index, start, None))
+            else:
+                cuts.append(_Cut(name, index, slice(start, start + size),
+                                 None if len(row_shape) == 1 else row_shape))
+            start += size
+
+    def packed(weights: irbfn.Params, rows: Array) -> tuple[Array, ...]:
+        out = plan(weights, rows)
+        return tuple(out[members[0]] if len(members) == 1 else
+                     jnp.concatenate([out[k].reshape(rows.shape[0], -1) for k in members], axis=1)
+                     for members in groups)
+
+    return jax.jit(packed), tuple(sorted(cuts, key=lambda cut: _plan_rank(cut.name)))
 
 
 def build_vjp_fn(config: irbfn.IRBFNConfig, variant: Variant):
@@ -438,7 +519,8 @@ class Planner:
         self.metadata = metadata
         self.buckets = tuple(sorted(buckets))
         self.path = path
-        # Variant or ("vjp", Variant) -> jitted function, least recently used first
+        # least recently used first: Variant -> (packed jitted function, its cuts), as
+        # build_packed_plan_fn returns them; ("vjp", Variant) -> jitted function
         self._fns: OrderedDict[object, Any] = OrderedDict()
         self._warm: set[tuple[Variant, int]] = set()  # (variant, bucket) pairs compiled
         self._warm_everywhere: frozenset[Variant] = frozenset()  # variants warm in every bucket
@@ -467,6 +549,10 @@ class Planner:
                     self._warm = {pair for pair in self._warm if pair[0] != evicted}
                     self._warm_everywhere = self._warm_everywhere - {evicted}
             return self._fns[key]
+
+    def _build(self, variant: Variant):
+        """The packed plan function of variant and its cuts (`build_packed_plan_fn`)."""
+        return build_packed_plan_fn(self.config, variant, self.serving_weights)
 
     def bucket_of(self, rows: int) -> int:
         """The bucket a batch of `rows` rows runs in (more than the largest are split into it)."""
@@ -501,16 +587,22 @@ class Planner:
         n = rows.shape[0]
         size = bucket_for(n, self.buckets)
         padded = _pad_rows(rows, size, edge=True)
-        fn = self._compiled(variant, lambda: build_plan_fn(self.config, variant))
+        fn, cuts = self._compiled(variant, lambda: self._build(variant))
         before = fn._cache_size()
         # numpy in: jit puts it on the device faster than a jnp.asarray first would (~0.15 ms).
-        out = fn(self.serving_weights, np.ascontiguousarray(padded, np.float32))
+        arrays = [np.asarray(a) for a in fn(self.serving_weights,
+                                            np.ascontiguousarray(padded, np.float32))]
         if fn._cache_size() != before:
             self.compiles += 1
-        if not variant.num_samples:  # the function has no states output (build_plan_fn)
-            out = {**out, "states": np.empty((n, 0, len(STATE_COLUMNS)), out["params"].dtype)}
-        # jit returns a dict in sorted key order; Plan's order lets Plan.of take its fast path
-        return {k: np.asarray(out[k])[:n] for k in sorted(out, key=_plan_rank)}, size
+        # In Plan's field order (the cuts'), which lets Plan.of take its fast path.
+        out = {}
+        for name, index, columns, row_shape in cuts:
+            if index < 0:
+                out[name] = np.empty((n, *row_shape), np.float32)
+                continue
+            a = arrays[index][:n] if columns is None else arrays[index][:n, columns]
+            out[name] = a if row_shape is None else a.reshape(n, *row_shape)
+        return out, size
 
     def warmup(self, variants: list[Variant] | None = None, *, rows: int | None = None) -> None:
         """Compile each variant (default: the plain default variant) for every bucket, or only
@@ -523,7 +615,7 @@ class Planner:
             variant.check()
             row = np.concatenate([[5.0, 0.0, 0.0, 0.0, 0.0],
                                   _WARMUP_PROFILE_ROW if variant.speed_profile else []])
-            self._compiled(variant, lambda: build_plan_fn(self.config, variant))  # a use (LRU)
+            self._compiled(variant, lambda: self._build(variant))  # a use (LRU)
             for size in self._sizes(rows):
                 if self.is_warm(variant, size):
                     continue

@@ -46,6 +46,18 @@ ffi::Error SizeError(const char* what) {
   return ffi::Error::InvalidArgument(std::string("trajgen kernel: ") + what);
 }
 
+// Scratch space of the calling thread, kept from one call to the next: slot kSlot of type T is
+// one array, not zeroed, which grows to the largest call's size and is not given back while the
+// thread lives (a few MB at the 4096 bucket). As std::vectors, the network kernel's arrays were
+// allocated, zeroed and freed by every call (about 170 KB for 500 goals): in perf's profile of
+// 500-goal params-only plans, memset, malloc and free fell from 5.4 % to 3.9 % of the samples.
+template <typename T, int kSlot>
+T* Scratch(size_t count) {
+  thread_local std::vector<T> slot;
+  if (slot.size() < count) slot.resize(count);
+  return slot.data();
+}
+
 // A batch padded to its bucket ends in copies of its last row (planner._pad_rows). Every kernel
 // here computes a row from that row alone, so trailing copies are computed once and their outputs
 // copied: rows [0, RowsToCompute) are computed, then CopyTrailing fills the rest. (500 goals in
@@ -374,7 +386,7 @@ TRAJGEN_INLINE ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s,
   }
   // The kept pairs in row order, branch-free too: every pair is written (at or after the kept
   // ones so far), and the count advances by whether it is kept.
-  std::vector<int64_t> kept_pairs(pairs);
+  int64_t* kept_pairs = Scratch<int64_t, 1>(pairs);
   int64_t kept = 0;
   for (size_t row = 0; row < rows; ++row) {
     T largest = T(0);
@@ -387,19 +399,20 @@ TRAJGEN_INLINE ffi::Error EvaluatePairs(ffi::ThreadPool& pool, const Net& s,
     }
   }
   // Then counting-sorted by region.
-  std::vector<int64_t> start(num_regions + 1, 0);
+  int64_t* start = Scratch<int64_t, 2>(num_regions + 1);
+  std::fill(start, start + num_regions + 1, int64_t(0));
   for (int64_t at = 0; at < kept; ++at) ++start[s.regions[kept_pairs[at]] + 1];
   for (int64_t r = 0; r < num_regions; ++r) start[r + 1] += start[r];
-  std::vector<int64_t> order(kept);
+  int64_t* order = Scratch<int64_t, 3>(kept);
   for (int64_t at = 0; at < kept; ++at) {
     const int64_t i = kept_pairs[at];
     order[start[s.regions[i]]++] = i;
   }
   Parallel(pool, kept, kMinPairsPerTask, [&](int64_t begin, int64_t end) {
     if constexpr (DT == ffi::F32) {
-      NetRangeF32(s, order.data(), begin, end);
+      NetRangeF32(s, order, begin, end);
     } else {
-      NetRangeF64(s, order.data(), begin, end);
+      NetRangeF64(s, order, begin, end);
     }
   });
   return ffi::Error::Success();
@@ -1177,12 +1190,15 @@ TRAJGEN_INLINE ffi::Error GoalRowsBody(ffi::ThreadPool& pool,
   const int64_t P = kShaped ? IntPow(kM, kJ) : job.per_row, E = kShaped ? 2 * kJ * kM : job.edges;
   const size_t Jc = kShaped ? size_t(kJ) : grid.split_dims.size();
   const auto m = static_cast<size_t>(n);
-  std::vector<T> xn(m * inputs), args(m * E), gamma(m * P), pair_out(m * P * outputs);
-  std::vector<int64_t> first(m * Jc);
-  std::vector<int32_t> regions(m * P);
+  T* xn = Scratch<T, 0>(m * inputs);
+  T* args = Scratch<T, 1>(m * E);
+  T* gamma = Scratch<T, 2>(m * P);
+  T* pair_out = Scratch<T, 3>(m * P * outputs);
+  int64_t* first = Scratch<int64_t, 0>(m * Jc);
+  int32_t* regions = Scratch<int32_t, 0>(m * P);
   GridArguments<T, kD, kJ, kM>(grid, job.bounds, job.goals, job.goal_width, inputs, 0, n, E,
-                               xn.data(), args.data(), first.data());
-  SigmoidInPlace<T>(args.data(), n * E);
+                               xn, args, first);
+  SigmoidInPlace<T>(args, n * E);
   // The block's pairs, row-major with the last split dim fastest: pair p's region is the
   // row's first region plus region_offset[p], and its factor for split dim j is the weight of
   // cell cell_of(p, j) of that dim's m, at cell_at[j] + cell in the row's weights.
@@ -1204,7 +1220,7 @@ TRAJGEN_INLINE ffi::Error GoalRowsBody(ffi::ThreadPool& pool,
   // in the JAX form's order: 1 times the split dims' weights, first to last.
   std::vector<T> cell_weight(E / 2);
   for (int64_t row = 0; row < n; ++row) {
-    const T* sig = args.data() + row * E;
+    const T* sig = args + row * E;
     for (int64_t c = 0; c < E / 2; ++c) cell_weight[c] = sig[2 * c] * sig[2 * c + 1];
     int64_t base = 0;
     for (size_t j = 0; j < Jc; ++j) base += first[row * Jc + j] * job.strides[j];
@@ -1216,10 +1232,10 @@ TRAJGEN_INLINE ffi::Error GoalRowsBody(ffi::ThreadPool& pool,
       gamma[row * P + p] = g;
     }
   }
-  Net s{xn.data(), regions.data(), gamma.data(), job.scaled_centres, job.inv_widths,
-        job.weights, job.bias, pair_out.data(), nullptr, n, P, inputs, outputs,
+  Net s{xn, regions, gamma, job.scaled_centres, job.inv_widths,
+        job.weights, job.bias, pair_out, nullptr, n, P, inputs, outputs,
         job.centres_per_region, job.num_regions};
-  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma.data(), job.skip_below);
+  ffi::Error error = EvaluatePairs<DT>(pool, s, gamma, job.skip_below);
   if (error.failure()) return error;
   const T* g = job.goals;
   T* out = job.params;

@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from trajgen.limits import BUCKET_SIZES
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -21,7 +23,7 @@ def test_gpu_script_runs_and_writes_its_figures(tmp_path: Path) -> None:
     figures = json.loads((tmp_path / "gpu.json").read_text())
     planner, training = figures["planner"], figures["training"]
     assert planner["platform"] == "cpu" and figures["quick"]
-    assert planner["compiles"] == 5  # every bucket of the plain variant, at warm-up
+    assert planner["compiles"] == len(BUCKET_SIZES)  # the plain variant's, at warm-up
     assert planner["plain"]["bucket"] == 512 and planner["large_batch"]["bucket"] == 4096
     assert planner["large_batch"]["goals"] == 4000
     for name in ("plain", "params_only", "jacobians", "large_batch"):

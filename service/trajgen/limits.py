@@ -47,8 +47,11 @@ MAX_NUM_SAMPLES = 1000
 # States per trajectory when a request does not say.
 DEFAULT_NUM_SAMPLES = 100
 MAX_REFINE_STEPS = 10
-# Row counts the planner compiles for (ahead of time at start-up); larger requests are split.
-BUCKET_SIZES: tuple[int, ...] = (1, 8, 64, 512, 4096)
+# Row counts the planner compiles for (ahead of time at start-up), the powers of two to 4096;
+# larger requests are split. A batch pads to at most twice its rows: in powers of 8, 600 goals
+# ran in the 4096 bucket at 2.3x the time of the 1024 bucket (params + 100 states), 2.9x with
+# Jacobians (docs/service.md); 13 buckets took the default variant's warm-up from 0.7 to 1.9 s.
+BUCKET_SIZES: tuple[int, ...] = tuple(2**k for k in range(13))
 # Which implementation the planner compiles: "auto" = the native CPU kernels (trajgen.native) when
 # they are built and the backend is the CPU, else pure JAX; "native" = the kernels or an error at
 # start-up; "jax" = pure JAX (the reference functions, any backend).

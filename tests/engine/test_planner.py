@@ -152,14 +152,15 @@ def test_equal_variants_share_a_function_and_outputs_come_in_plan_order(planner)
 def test_run_bucket_cuts_the_packed_outputs_into_the_plan_functions_arrays(planner, variant):
     """run_bucket runs the packed function: its small outputs, concatenated per dtype, are cut
     back into exactly the arrays (values, dtypes, shapes) of build_plan_fn's dict, in Plan order."""
-    rows = GOALS.astype(np.float32)
+    rows = GOALS[:3].astype(np.float32)  # padded to the 4 bucket
     if variant.speed_profile:
         speed_profile = (SpeedProfile("trapezoidal", v0=0.0, vf=0.5, a_max=1.0, v_max=2.0)
                          if variant.speed_profile == Kind.TRAPEZOIDAL
                          else SpeedProfile("linear", v0=1.0, vf=3.0))
         columns = columns_for(speed_profile, max_lateral_accel=2.0)
         rows = widen(rows, columns)
-    padded = np.concatenate([rows, np.repeat(rows[-1:], 4, axis=0)])  # the 8 bucket, as run_bucket
+    size = planner.bucket_of(len(rows))
+    padded = np.concatenate([rows, np.repeat(rows[-1:], size - len(rows), axis=0)])  # as run_bucket
     expected = {k: np.asarray(v)[:len(rows)]
                 for k, v in build_plan_fn(planner.config, variant)(planner.serving_weights,
                                                                    padded).items()}
@@ -167,8 +168,8 @@ def test_run_bucket_cuts_the_packed_outputs_into_the_plan_functions_arrays(plann
     packed = packed_fn(planner.serving_weights, padded)
     small = [k for k, v in expected.items() if np.prod(v.shape[1:]) <= PACKED_MAX_ROW_VALUES]
     assert len(packed) == len(expected) - len(small) + len({expected[k].dtype for k in small})
-    arrays, size = planner.run_bucket(rows, variant)
-    assert size == 8
+    arrays, padded_to = planner.run_bucket(rows, variant)
+    assert padded_to == size > len(rows)
     names = [k for k in Plan._fields if k in expected or k == "states"]
     assert list(arrays) == names
     for name in names:

@@ -383,13 +383,14 @@ def build_packed_plan_fn(config: irbfn.IRBFNConfig, variant: Variant,
     groups: list[list[str]] = []  # the names of each returned array
     packed_of: dict[Any, list[str]] = {}  # dtype -> its small outputs
     for name in names:
-        if int(np.prod(shapes[name].shape[1:])) <= PACKED_MAX_ROW_VALUES:
-            if shapes[name].dtype not in packed_of:
-                packed_of[shapes[name].dtype] = []
-                groups.append(packed_of[shapes[name].dtype])
-            packed_of[shapes[name].dtype].append(name)
-        else:
+        shape = shapes[name]
+        if int(np.prod(shape.shape[1:])) > PACKED_MAX_ROW_VALUES:
             groups.append([name])
+        elif shape.dtype in packed_of:
+            packed_of[shape.dtype].append(name)
+        else:
+            packed_of[shape.dtype] = [name]
+            groups.append(packed_of[shape.dtype])
     cuts = [] if variant.num_samples else [_Cut("states", -1, None, (0, len(STATE_COLUMNS)))]
     for index, members in enumerate(groups):
         start = 0

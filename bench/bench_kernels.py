@@ -5,12 +5,12 @@ it stands and as `--against REV` had it (`git archive`: the kernels with their b
 planner that calls them), builds each copy's `service/trajgen/native/kernels.cc` beside it with
 setup.py's compiler flags, and times
 `Planner.run_bucket` on set P (500 noisy goals, the 512 bucket; params only, params + 100 states,
-and with Jacobians), and the same calls on the first 100 goals of each set (a part-filled 512
-bucket, padded with copies of the last goal), in child processes that take turns, PAIRS pairs in
-alternating order, so both builds see the same machine. Each child runs the six calls round-robin
-in blocks; a build's figure is the median over its children of their median call. The children
-also return the params of one goal set, so the table says how far the two builds' results
-differ.
+and with Jacobians), and the same calls on the first 100 goals of each set (a part-filled bucket,
+padded with copies of the last goal; the table names each build's), in child processes that take
+turns, PAIRS pairs in alternating order, so both builds see the same machine. Each child runs the
+six calls round-robin in blocks; a build's figure is the median over its children of their median
+call. The children also return the params of one goal set, so the table says how far the two
+builds' results differ.
 
 With `--isa x86-64-v3` both builds leave out their AVX-512 clones (the `TRAJGEN_CLONES` list
 without x86-64-v4), which times the AVX2 code on a machine that has AVX-512.
@@ -74,8 +74,8 @@ variants = {{"params": Variant(num_samples=0), "states": Variant(num_samples=100
              "jacobians": Variant(num_samples=100, jacobians=True)}}
 calls = {{f"{{name}}{{suffix}}": (variant, rows, {calls}[name]) for suffix, rows in (("", 500),
          ("@part", {part})) for name, variant in variants.items()}}
-for variant in variants.values():
-    planner.run_bucket(pool[0], variant)  # compile
+buckets = {{name: planner.run_bucket(pool[0][:rows], variant)[1]  # compiles, and the bucket
+           for name, (variant, rows, _) in calls.items()}}
 times = {{name: [] for name in calls}}
 for block in range({blocks}):
     for name, (variant, rows, count) in calls.items():
@@ -86,7 +86,7 @@ for block in range({blocks}):
             times[name].append(time.perf_counter() - t0)
 params = planner.run_bucket(pool[0], variants["params"])[0]["params"]
 print(json.dumps({{"median_ms": {{k: 1e3 * float(np.median(v)) for k, v in times.items()}},
-                  "params": params.tolist()}}))
+                  "buckets": buckets, "params": params.tolist()}}))
 """
 
 
@@ -191,10 +191,17 @@ def main(argv: list[str] | None = None) -> int:
               "jacobians": "params + 100 states, jacobians=True"}
     lines = [f"| `run_bucket` | {base_rev} (ms) | this checkout (ms) | speed-up |",
              "|---|---:|---:|---:|"]
-    for suffix, goals in (("", "500 goals"), ("@part", f"{PART} goals (512 bucket)")):
+    def bucket(name: str, call: str) -> int:
+        return runs[name][0].get("buckets", {}).get(call, 512)  # a build before buckets were said
+
+    for suffix, goals in (("", 500), ("@part", PART)):
         for call, label in labels.items():
             base, now = median("base", call + suffix), median("now", call + suffix)
-            lines.append(f"| {goals}, {label} | {base:.3f} | {now:.3f} | {base / now:.2f}x |")
+            sizes = {bucket(name, call + suffix) for name in runs}
+            where = (f"bucket {sizes.pop()}" if len(sizes) == 1 else
+                     f"bucket {bucket('base', call + suffix)} / {bucket('now', call + suffix)}")
+            lines.append(f"| {goals} goals ({where}), {label} | {base:.3f} | {now:.3f} | "
+                         f"{base / now:.2f}x |")
     table = "\n".join(lines)
     per_pair = [b["median_ms"]["params"] / n["median_ms"]["params"]
                 for b, n in zip(runs["base"], runs["now"])]
@@ -210,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
            if args.isa == "native" else "x86-64-v3 (AVX2): both builds without their AVX-512 clones")
     section = f"""{SECTIONS[args.isa]}
 
-The planner's calls on set P, and on its first {PART} goals (the 512 bucket, part-filled), with
+The planner's calls on set P, and on its first {PART} goals (a part-filled bucket), with
 the `trajgen` package of this checkout against the package
 at {base_rev}, each with its native kernels (`{KERNELS}`) built by the same flags;
 the model and JAX are the same in both. Written by `bench/bench_kernels.py` (its docstring

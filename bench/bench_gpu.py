@@ -16,8 +16,9 @@ Measured, in this order:
      goals per second.
   3. Device memory (`Device.memory_stats()`, where the backend reports it): in use after the
      model loaded, and the peak over everything above (the target: below the paper's 273.58 MiB).
-  4. Training: a tiny LUT solved exactly (`offline.lut`, 4,563 goals), then `offline.train` with a
-     tiny model (least squares, then Adam epochs), its time and its errors.
+  4. Training: a tiny LUT solved exactly (`offline.lut`, 4,563 goals, `train.SMOKE_GRID_SPECS`),
+     then `offline.train` with a tiny model (`train.SMOKE_MODEL`; least squares, then Adam
+     epochs), its time and its errors.
 
 Run `python bench/bench_gpu.py --out DIR` (full) or `--quick` (fewer calls). Writes DIR/gpu.json
 (every figure) and DIR/gpu.md (the table, also printed).
@@ -45,21 +46,6 @@ NUM_SAMPLES = 100
 LARGE_BATCH_COPIES = 8
 FULL = {"repeats": 200, "jacobian_repeats": 50, "epochs": 5}
 QUICK = {"repeats": 20, "jacobian_repeats": 5, "epochs": 1}
-
-# The tiny training problem (the one tests/offline/test_train.py trains): 13 x 13 x 9 x 3 goals
-# at kappa_f = 0 and a model of 100 regions with 12 centres each.
-TINY_GRID = {"x": "1.5:4.5:0.25", "y": "-1.5:1.5:0.25", "theta": "-0.4:0.4:0.1",
-             "kappa0": "-0.2:0.2:0.2", "kappa_f": "0"}
-
-
-def _tiny_model():
-    from trajgen.model import irbfn
-
-    return irbfn.IRBFNConfig(
-        domain_low=(1.5, -1.5, -0.4, -0.2), domain_high=(4.5, 1.5, 0.4, 0.2),
-        region_size=(1.0, 1.0, 0.4), region_low=(0.5, -2.5, -0.8), region_high=(5.5, 2.5, 0.8),
-        zeta=(15.0, 15.0, 40.0), centres_per_region=12)
-
 
 def _mib(value: int | None) -> float | None:
     return None if value is None else value / 2**20
@@ -112,14 +98,14 @@ def measure_training(reps: dict) -> dict:
     from trajgen.offline import lut, train
     from trajgen.offline.grid import grid_from_specs
 
-    grid = grid_from_specs(TINY_GRID)
+    grid = grid_from_specs(train.SMOKE_GRID_SPECS)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "tiny.npz"
         t0 = time.perf_counter()
         lut.build_lut(grid, path, chunk_size=4096, workers=1, progress=False)
         lut_s = time.perf_counter() - t0
-        config = train.TrainConfig(model=_tiny_model(), epochs=reps["epochs"], batch_size=200,
-                                   micro_batch=100)
+        config = train.TrainConfig(model=train.SMOKE_MODEL, epochs=reps["epochs"],
+                                   batch_size=200, micro_batch=100)
         result = train.train(path, None, config, workdir=Path(tmp) / "work", progress=False)
     last = result.log[-1]
     return {"backend": jax.default_backend(), "lut_goals": grid.size, "lut_s": lut_s,

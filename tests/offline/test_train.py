@@ -15,12 +15,8 @@ from trajgen.model import irbfn, load_model
 from trajgen.offline import evaluate, lut, train
 from trajgen.offline.grid import grid_from_specs
 
-TINY_GRID = {"x": "1.5:4.5:0.25", "y": "-1.5:1.5:0.25", "theta": "-0.4:0.4:0.1",
-             "kappa0": "-0.2:0.2:0.2", "kappa_f": "0"}
-TINY_MODEL = irbfn.IRBFNConfig(
-    domain_low=(1.5, -1.5, -0.4, -0.2), domain_high=(4.5, 1.5, 0.4, 0.2),
-    region_size=(1.0, 1.0, 0.4), region_low=(0.5, -2.5, -0.8), region_high=(5.5, 2.5, 0.8),
-    zeta=(15.0, 15.0, 40.0), centres_per_region=12)
+TINY_GRID = train.SMOKE_GRID_SPECS
+TINY_MODEL = train.SMOKE_MODEL
 
 
 @pytest.fixture(scope="module")

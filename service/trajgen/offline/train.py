@@ -61,6 +61,16 @@ BUNDLED_RIDGE = 1e-12
 # shortest solution jumps between branches, fitting across the jump spoils the neighbouring fits.
 BUNDLED_MAX_LENGTH_RATIO = 2.0
 
+# A tiny training problem, to check that training runs where it is deployed (bench/gpu.sh on an
+# accelerator; the training tests): a LUT grid of 13 x 13 x 9 x 3 = 4,563 goals at kappa_f = 0
+# (`offline.grid.grid_from_specs`) and a model of 5 x 5 x 4 regions with 12 centres each on it.
+SMOKE_GRID_SPECS = {"x": "1.5:4.5:0.25", "y": "-1.5:1.5:0.25", "theta": "-0.4:0.4:0.1",
+                    "kappa0": "-0.2:0.2:0.2", "kappa_f": "0"}
+SMOKE_MODEL = irbfn.IRBFNConfig(
+    domain_low=(1.5, -1.5, -0.4, -0.2), domain_high=(4.5, 1.5, 0.4, 0.2),
+    region_size=(1.0, 1.0, 0.4), region_low=(0.5, -2.5, -0.8), region_high=(5.5, 2.5, 0.8),
+    zeta=(15.0, 15.0, 40.0), centres_per_region=12)
+
 
 @dataclass(frozen=True)
 class TrainConfig:

@@ -109,8 +109,8 @@ def measure_training(reps: dict) -> dict:
         result = train.train(path, None, config, workdir=Path(tmp) / "work", progress=False)
     last = result.log[-1]
     return {"backend": jax.default_backend(), "lut_goals": grid.size, "lut_s": lut_s,
-            "train_s": result.seconds,
-            "epochs": reps["epochs"], "stages": [row["stage"] for row in result.log],
+            "train_s": result.seconds, "epochs": reps["epochs"],
+            "stages": [row["stage"] for row in result.log],
             "final_train_mse": last.get("train_mse"), "final_val_mse": last.get("val_mse")}
 
 
@@ -176,10 +176,10 @@ def main() -> int:
             f"{' --quick' if args.quick else ''}`)",
             f"- Date: {started:%Y-%m-%d %H:%M} UTC; the whole run took {seconds:.0f} s",
             f"- Device: {r['device']} ({r['device_kind'] or r['platform']}), jax {r['jax']}, "
-            f"Python {platform.python_version()}, {platform.machine()}",
-            "" if r["platform"] == "gpu" else
-            "- Not a GPU: these are the CPU's figures, from a check of the script.", ""]
-    text = "\n".join([line for line in head if line != ""] + [""] + table(r, t)) + "\n"
+            f"Python {platform.python_version()}, {platform.machine()}"]
+    if r["platform"] != "gpu":
+        head.append("- Not a GPU: these are the CPU's figures, from a check of the script.")
+    text = "\n".join(head + [""] + table(r, t)) + "\n"
     (args.out / "gpu.md").write_text(text)
     (args.out / "gpu.json").write_text(json.dumps(
         {"started": started.isoformat(), "seconds": seconds, "planner": r, "training": t,

@@ -539,12 +539,21 @@ class Planner:
         """The jitted function cached under `key`, built by `build()` on first use (thread-safe).
 
         At most MAX_COMPILED_VARIANTS functions are kept; the least recently used goes first.
+        `build()` runs outside the lock: a packed plan function traces its variant to lay out its
+        outputs (`build_packed_plan_fn`: 0.2 s with Jacobians, 0.6 s with refinement too), which
+        under the lock would hold up every other thread's call, the device thread's warm variants
+        included. Two threads may then build one key; the first one stored is kept.
         """
         with self._lock:
             if key in self._fns:
                 self._fns.move_to_end(key)
+                return self._fns[key]
+        built = build()
+        with self._lock:
+            if key in self._fns:
+                self._fns.move_to_end(key)
             else:
-                self._fns[key] = build()
+                self._fns[key] = built
                 while len(self._fns) > MAX_COMPILED_VARIANTS:
                     evicted, _ = self._fns.popitem(last=False)
                     self._warm = {pair for pair in self._warm if pair[0] != evicted}

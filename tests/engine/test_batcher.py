@@ -8,7 +8,7 @@ import random
 import threading
 import time
 from collections.abc import AsyncIterator, Hashable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -381,6 +381,72 @@ def test_large_request_is_split_and_reassembled_in_order() -> None:
         np.testing.assert_array_equal(np.concatenate([g for _, g in device.calls]), goals)
 
     asyncio.run(scenario())
+
+
+class EndpointRows(NamedTuple):
+    """A values_type for SpiralDevice's arrays, with two fields it does not give."""
+
+    endpoint: np.ndarray
+    x: np.ndarray
+    note: object = None
+    extra: object = None
+
+
+def assert_typed_result_matches(result: Result, goals: np.ndarray) -> None:
+    """The result's values are an EndpointRows with the request's own rows (as
+    assert_result_matches checks them) and None in the fields the device does not give."""
+    values = result.values
+    assert type(values) is EndpointRows and values.note is None and values.extra is None
+    assert_result_matches(Result(result.names, tuple(values[:2]), result.queue_s,
+                                 result.compute_s, result.batch_rows), goals)
+
+
+@pytest.mark.timeout(30)
+def test_values_type_builds_every_requests_values_however_it_ran() -> None:
+    """In a batch of 1-row requests (cut at once), beside a longer request (sliced), and split
+    over two batches whose second holds only 1-row segments, each request gets its values as
+    the values_type; a batch whose names do not lead its fields gets plain tuples."""
+    def other_names(goals: np.ndarray, key: Hashable) -> BatchOutput:
+        return BatchOutput({"x": goals[:, 0].copy()}, goals.shape[0])
+
+    async def scenario() -> None:
+        device = SpiralDevice(sleep_s=0.05)
+        keyed = {"k": device, "other": other_names}
+        batcher = Batcher(lambda goals, key: keyed[key](goals, key),
+                          BatcherConfig(max_batch_rows=8, max_delay_s=0.0),
+                          values_type=EndpointRows)
+        await batcher.start()
+        try:
+            first = asyncio.ensure_future(batcher.submit(goals_of(1), "k"))
+            await asyncio.sleep(0.01)  # the device holds the first batch; these queue behind it
+            ones = [goals_of(1) for _ in range(5)]
+            one_results = await asyncio.gather(*(batcher.submit(g, "k") for g in ones))
+            mixed = [goals_of(1), goals_of(3)]
+            mixed_results = await asyncio.gather(*(batcher.submit(g, "k") for g in mixed))
+            blocker = asyncio.ensure_future(batcher.submit(goals_of(1), "k"))
+            await asyncio.sleep(0.01)
+            split, after = goals_of(9), [goals_of(1) for _ in range(3)]
+            split_results = await asyncio.gather(batcher.submit(split, "k"),
+                                                 *(batcher.submit(g, "k") for g in after))
+            plain = await batcher.submit(goals_of(2), "other")
+            assert_typed_result_matches(await first, device.calls[0][1])
+            await blocker
+        finally:
+            await batcher.stop(grace_s=2.0)
+        # the 9 rows ran as 8 (a full batch) and 1 beside the three 1-row requests
+        assert device.batch_sizes() == [1, 5, 4, 1, 8, 4]
+        for result, goals in zip(one_results + mixed_results + split_results,
+                                 ones + mixed + [split, *after]):
+            assert_typed_result_matches(result, goals)
+        assert type(plain.values) is tuple and plain.names == ("x",)
+
+    asyncio.run(scenario())
+
+
+def test_values_type_must_be_a_named_tuple_class() -> None:
+    for bad in (tuple, dict, EndpointRows(1, 2)):
+        with pytest.raises(TypeError, match="values_type must be a NamedTuple class"):
+            Batcher(SpiralDevice(), values_type=bad)
 
 
 @pytest.mark.timeout(30)

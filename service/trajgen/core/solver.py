@@ -127,6 +127,12 @@ def _all_finite(values: np.ndarray) -> bool:
     return bool(np.isfinite(values).all())
 
 
+# dtype argument -> the dtype object whose arrays take as_goal_array's fast path (compared by
+# identity: `is` costs a third of `==` against a type, once per request)
+_DTYPES = {np.float32: np.dtype(np.float32), np.float64: np.dtype(np.float64)}
+_GOAL_WIDTH = len(GOAL_COLUMNS)
+
+
 def as_goal_array(goals: object, *, dtype: type = np.float64) -> np.ndarray:
     """Validate goals and pad them to 5 columns.
 
@@ -137,8 +143,8 @@ def as_goal_array(goals: object, *, dtype: type = np.float64) -> np.ndarray:
     Raises:
       InvalidRequest: wrong shape, or a value that is not a finite number (names row and column).
     """
-    if (isinstance(goals, np.ndarray) and goals.dtype == dtype and goals.ndim == 2
-            and goals.shape[1] == len(GOAL_COLUMNS) and len(goals) and _all_finite(goals)):
+    if (type(goals) is np.ndarray and goals.dtype is _DTYPES.get(dtype) and goals.ndim == 2
+            and goals.shape[1] == _GOAL_WIDTH and len(goals) and _all_finite(goals)):
         return goals.copy()  # already what this returns (the common case of the batcher's callers)
     try:
         arr = np.asarray(goals, dtype=np.float64)

@@ -19,6 +19,7 @@ import collections
 import dataclasses
 import enum
 import heapq
+import itertools
 import math
 import numbers
 import threading
@@ -152,7 +153,8 @@ class Result(NamedTuple):
       names: the names of run_batch's arrays, in its order.
       values: one array per name, each with leading dimension n = the request's rows, in the
         request's order. (Tuples, not a dict: a dict per request costs the event loop more than
-        a small request's share of its batch.)
+        a small request's share of its batch.) With the Batcher's values_type, an instance of
+        it whenever the names are its leading fields.
       queue_s: seconds from submit to the start of the first batch that ran it.
       compute_s: device seconds of the batches that ran it (summed when it was split).
       batch_rows: rows of the largest batch it ran in.
@@ -390,8 +392,23 @@ def _batch_error(error: Exception, rows: int) -> Exception:
     return wrapped
 
 
-def _assemble(request: _Request) -> Result:
-    """Concatenate the pieces of a finished request, in row order."""
+def _typed(values: tuple[np.ndarray, ...], values_type: Any) -> tuple[np.ndarray, ...]:
+    """values as an instance of values_type (None: as they are), its other fields None."""
+    if values_type is None:
+        return values
+    return tuple.__new__(values_type, values + (None,) * (len(values_type._fields) - len(values)))
+
+
+def _values_type_for(names: tuple[str, ...], values_type: Any) -> Any:
+    """values_type where names are its leading fields (whose values the batch gives), else None."""
+    if values_type is None or names != values_type._fields[:len(names)]:
+        return None
+    return values_type
+
+
+def _assemble(request: _Request, values_type: Any = None) -> Result:
+    """Concatenate the pieces of a finished request, in row order (as values_type, where its
+    leading fields are the pieces' names)."""
     pieces = request.pieces
     assert pieces, "a finished split request has pieces"
     names, values = pieces[0]
@@ -401,7 +418,7 @@ def _assemble(request: _Request) -> Result:
         values = tuple(np.concatenate(parts) for parts in zip(*(p[1] for p in pieces)))
     return Result(
         names=names,
-        values=values,
+        values=_typed(values, _values_type_for(names, values_type)),
         queue_s=request.queue_s if request.queue_s is not None else 0.0,
         compute_s=request.compute_s,
         batch_rows=request.batch_rows,
@@ -437,15 +454,24 @@ class Batcher:
       config: limits; see BatcherConfig.
       can_inline: `(key, rows) -> bool`, asked before a batch within config.inline_max_rows runs
         inline (the engine allows only buckets that are compiled); None allows every one.
+      values_type: a NamedTuple class (its fields after the given ones defaulting to None), or
+        None: each Result.values is built as an instance of it, when run_batch's names are its
+        leading fields, so that a caller who wants one (the engine: `Plan`) does not build a
+        second object per request from the tuple (Result.values stays a plain tuple otherwise).
     """
 
     def __init__(self, run_batch: RunBatch, config: BatcherConfig = BatcherConfig(), *,
-                 can_inline: CanInline | None = None) -> None:
+                 can_inline: CanInline | None = None, values_type: Any = None) -> None:
         if not callable(run_batch):
             raise TypeError("run_batch must be callable")
         if can_inline is not None and not callable(can_inline):
             raise TypeError("can_inline must be callable or None")
+        if values_type is not None and not (isinstance(values_type, type)
+                                            and issubclass(values_type, tuple)
+                                            and hasattr(values_type, "_fields")):
+            raise TypeError("values_type must be a NamedTuple class or None")
         self._run_batch = run_batch
+        self._values_type: Any = values_type
         self._can_inline = can_inline
         self._config = config
         self._state = _State.NEW
@@ -931,10 +957,20 @@ class Batcher:
             self._record_timing(compute_s, batch.rows)
             names, values = ran.names, ran.values
             segments = batch.segments
+            values_type = _values_type_for(names, self._values_type)
             # Views of the copy. When every segment is one row (small requests), each array's
-            # row views are cut at once, in C: cheaper for the loop than slicing row by row.
-            one_row_views = (list(zip(*[list(a[:, None]) for a in values]))
-                             if values and len(segments) == batch.rows else None)
+            # row views are cut at once, in C (and made values_type at once, also in C: its
+            # missing fields from one endless iterator of None): cheaper for the loop than
+            # slicing row by row.
+            one_row_views: list[Any] | None = None
+            if values and len(segments) == batch.rows:
+                columns = [list(a[:, None]) for a in values]
+                if values_type is None:
+                    one_row_views = list(zip(*columns))
+                else:
+                    absent = [itertools.repeat(None)] * (len(values_type._fields) - len(values))
+                    one_row_views = list(map(tuple.__new__, itertools.repeat(values_type),
+                                             zip(*columns, *absent)))
             for request, start, stop, offset in segments:
                 if request.outcome is not None or request.future.done():
                     # cancelled, expired or stopped meanwhile (a done future with no outcome: its
@@ -945,6 +981,8 @@ class Batcher:
                     piece: tuple[np.ndarray, ...] = one_row_views[offset]
                 else:
                     piece = tuple([a[offset:offset + rows] for a in values])
+                    if rows == request.rows:
+                        piece = _typed(piece, values_type)
                 if rows == request.rows:  # in one piece
                     request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
                     request.future.set_result(Result(names, piece,
@@ -957,7 +995,8 @@ class Batcher:
                 request.batch_rows = max(request.batch_rows, batch.rows)
                 if request.pieces is None:
                     request.pieces = []
-                request.pieces.append((names, piece))
+                # (a one-row piece of a split request may be values_type: its arrays only)
+                request.pieces.append((names, tuple(piece[:len(names)])))
                 request.rows_done += rows
                 if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
                     self._settle_split(request)
@@ -968,7 +1007,7 @@ class Batcher:
     def _settle_split(self, request: _Request) -> None:
         """Resolve a split request whose last rows ran: its pieces concatenated in row order."""
         try:
-            result = _assemble(request)
+            result = _assemble(request, self._values_type)
         except Exception as exc:  # pieces that do not concatenate: fail this request only
             failure = RuntimeError(f"could not reassemble a split request: {exc!r}")
             failure.__cause__ = exc

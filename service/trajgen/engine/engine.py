@@ -54,7 +54,8 @@ class Engine:
         self._loop_cpu: frozenset[int] | None = None  # while the loop thread is pinned: its CPU
         self.metrics = metrics or EngineMetrics()
         # Inline batches (config.inline_max_rows) only where compiled: never a compile on the loop.
-        self.batcher = Batcher(self._run_batch, config, can_inline=planner.is_warm)
+        self.batcher = Batcher(self._run_batch, config, can_inline=planner.is_warm,
+                               values_type=Plan)
         self.metrics.queue_rows.set_function(lambda: self.batcher.queued_rows)
         self._tally = self.metrics.requests
         # New variants compile here, one at a time, never on the batcher's device thread.
@@ -187,8 +188,11 @@ class Engine:
             self._tally.count(type(exc).__name__)
             raise
         self._tally.answered(len(rows), result.queue_s, result.compute_s)
-        plan = Plan.of(result.names, result.values)
-        return plan, Timing(result.queue_s * 1e3, result.compute_s * 1e3, result.batch_rows)
+        values = result.values  # a Plan already where run_bucket's names lead Plan's fields
+        plan = values if type(values) is Plan else Plan.of(result.names, values)
+        # Timing(...) without its Python-level __new__, which costs about as much again
+        return plan, tuple.__new__(Timing, (result.queue_s * 1e3, result.compute_s * 1e3,
+                                            result.batch_rows))
 
     def _check_ready(self) -> None:
         if not self.ready:

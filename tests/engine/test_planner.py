@@ -125,8 +125,8 @@ def test_no_compilation_after_warmup():
 
 def test_equal_variants_share_a_function_and_outputs_come_in_plan_order(planner):
     """A transport builds a new Variant per request: an equal one finds the compiled function.
-    run_bucket's arrays come in Plan's field order, which Plan.of builds positionally; any other
-    order is built by name, to the same Plan."""
+    run_bucket's arrays come in Plan's field order (which lets the engine's batcher build the
+    Plan, values_type); Plan.of builds the same Plan from them in that order or any other."""
     first = Variant(num_samples=20, jacobians=True)
     again = Variant(20, True, 0, VehicleProfile(*DEFAULT_VEHICLE))
     assert first == again and hash(first) == hash(again) and first is not again

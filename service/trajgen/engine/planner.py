@@ -134,11 +134,8 @@ class Plan(NamedTuple):
 
     @classmethod
     def of(cls, names: tuple[str, ...], values: tuple[np.ndarray, ...]) -> Plan:
-        """The Plan of named arrays, e.g. `run_bucket`'s. Names that are the first fields in
-        order (`run_bucket` gives them in field order, and without Jacobians or controls they
-        are the first six) take the positional path, which costs a small request less."""
-        if names == cls._fields[:len(names)]:
-            return cls(*values)
+        """The Plan of named arrays, e.g. `run_bucket`'s. (Where the names are Plan's leading
+        fields, the engine's batcher builds the Plan itself: `Batcher(values_type=Plan)`.)"""
         return cls(**dict(zip(names, values)))
 
 
@@ -604,7 +601,7 @@ class Planner:
                                             np.ascontiguousarray(padded, np.float32))]
         if fn._cache_size() != before:
             self.compiles += 1
-        # In Plan's field order (the cuts'), which lets Plan.of take its fast path.
+        # In Plan's field order (the cuts'), which lets the engine's batcher build the Plan.
         out = {}
         for name, index, columns, row_shape in cuts:
             if index < 0:

@@ -1,15 +1,18 @@
 // trajgen C++ example client: one Generate call for one goal, prints params, endpoint and flags.
 //
 //   trajgen_client [--target host:port] [--token T] [--samples N] [--deadline-ms MS] [--float32]
-//                  x y theta [kappa0 [kappa_f]]
+//                  [--goal-messages] x y theta [kappa0 [kappa_f]]
 //
 // Defaults: --target from TRAJGEN_GRPC_TARGET, else localhost:50051; --token from
 // TRAJGEN_API_TOKEN (sent as "authorization: Bearer <token>"); --samples 100 (the server's
-// default); --deadline-ms 30000. Exit status: 0 served, 1 the server returned an error (its
+// default); --deadline-ms 30000. The goal goes as GenerateRequest.goals_float64_le (five
+// little-endian float64, what the server reads in bulk), or with --goal-messages as a Goal
+// message. Exit status: 0 served, 1 the server returned an error (its
 // status code name, message and the "trajgen-field" / "retry-after-ms" trailing metadata are
 // printed to stderr), 2 bad command line.
 #include <grpcpp/grpcpp.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstdint>
 #include <cstdio>
@@ -55,7 +58,7 @@ std::string Env(const char* name, const std::string& fallback) {
 int Usage(const char* argv0) {
   std::cerr << "usage: " << argv0
             << " [--target host:port] [--token T] [--samples N] [--deadline-ms MS] [--float32]"
-               " x y theta [kappa0 [kappa_f]]\n";
+               " [--goal-messages] x y theta [kappa0 [kappa_f]]\n";
   return 2;
 }
 
@@ -66,6 +69,18 @@ bool LittleEndian() {
   return first == 1;
 }
 
+// Doubles as little-endian float64 bytes (goals_float64_le), byte-swapped on a big-endian host.
+std::string Float64LE(const std::vector<double>& values) {
+  std::string bytes(values.size() * sizeof(double), '\0');
+  std::memcpy(bytes.data(), values.data(), bytes.size());
+  if (!LittleEndian()) {
+    for (size_t at = 0; at < bytes.size(); at += sizeof(double)) {
+      std::reverse(bytes.begin() + at, bytes.begin() + at + sizeof(double));
+    }
+  }
+  return bytes;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -74,6 +89,7 @@ int main(int argc, char** argv) {
   int samples = -1;  // absent: the server's default (100)
   long deadline_ms = 30000;
   bool float32 = false;
+  bool goal_messages = false;
   std::vector<double> goal;
   try {
     for (int i = 1; i < argc; ++i) {
@@ -87,6 +103,7 @@ int main(int argc, char** argv) {
       else if (arg == "--samples") samples = std::stoi(next());
       else if (arg == "--deadline-ms") deadline_ms = std::stol(next());
       else if (arg == "--float32") float32 = true;
+      else if (arg == "--goal-messages") goal_messages = true;
       else if (arg == "-h" || arg == "--help") return Usage(argv[0]) - 2;
       else goal.push_back(std::stod(arg));  // negative numbers are goal values too
     }
@@ -103,12 +120,16 @@ int main(int argc, char** argv) {
   auto stub = trajgen::v1::TrajectoryService::NewStub(channel);
 
   trajgen::v1::GenerateRequest request;
-  trajgen::v1::Goal* g = request.add_goals();
-  g->set_x(goal[0]);
-  g->set_y(goal[1]);
-  g->set_theta(goal[2]);
-  g->set_kappa0(goal[3]);
-  g->set_kappa_f(goal[4]);
+  if (goal_messages) {
+    trajgen::v1::Goal* g = request.add_goals();
+    g->set_x(goal[0]);
+    g->set_y(goal[1]);
+    g->set_theta(goal[2]);
+    g->set_kappa0(goal[3]);
+    g->set_kappa_f(goal[4]);
+  } else {
+    request.set_goals_float64_le(Float64LE(goal));  // n goals: 5 n values, goal after goal
+  }
   if (samples >= 0) request.set_num_samples(samples);
   request.set_request_id(1);
   if (float32) request.set_states_encoding(trajgen::v1::STATES_ENCODING_FLOAT32_LE);

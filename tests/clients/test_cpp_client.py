@@ -99,12 +99,19 @@ def test_generate_prints_the_planners_trajectory(binary, service, planner):
     np.testing.assert_allclose(list(_values(done.stdout, "states 8 end").values()),
                                list(packed_end.values()), rtol=1e-6, atol=1e-6)
 
+    # The goal as a Goal message instead of goals_float64_le (the default): the same plan.
+    done = _client(binary, service.grpc_target, "--samples", S, "--goal-messages", *goal)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert _values(done.stdout, "params") == params
+    assert _values(done.stdout, "states 8 end") == packed_end
+
 
 def test_invalid_goal_prints_the_status_and_field(binary, service):
-    done = _client(binary, service.grpc_target, "--samples", S, 5, 0, 4)
-    assert done.returncode == 1, done.stdout + done.stderr
-    assert "error INVALID_ARGUMENT" in done.stderr
-    assert "trajgen-field: goals[0].theta" in done.stderr
+    for encoding in ((), ("--goal-messages",)):  # packed (the default) and as a Goal message
+        done = _client(binary, service.grpc_target, "--samples", S, *encoding, 5, 0, 4)
+        assert done.returncode == 1, done.stdout + done.stderr
+        assert "error INVALID_ARGUMENT" in done.stderr
+        assert "trajgen-field: goals[0].theta" in done.stderr
     assert _client(binary, service.grpc_target, 1, 2).returncode == 2  # usage
 
 

@@ -93,17 +93,17 @@ def test_generate_prints_the_planners_trajectory(binary, service, planner):
     assert flags["converged"] == float(bool(expected.converged[0]))
     assert flags["in_domain"] == float(bool(expected.in_domain[0]))
 
-    packed_end = end
+    end_as_columns = end
     done = _client(binary, service.grpc_target, "--samples", S, "--float32", *goal)
     assert done.returncode == 0, done.stdout + done.stderr
     np.testing.assert_allclose(list(_values(done.stdout, "states 8 end").values()),
-                               list(packed_end.values()), rtol=1e-6, atol=1e-6)
+                               list(end_as_columns.values()), rtol=1e-6, atol=1e-6)
 
     # The goal as a Goal message instead of goals_float64_le (the default): the same plan.
     done = _client(binary, service.grpc_target, "--samples", S, "--goal-messages", *goal)
     assert done.returncode == 0, done.stdout + done.stderr
     assert _values(done.stdout, "params") == params
-    assert _values(done.stdout, "states 8 end") == packed_end
+    assert _values(done.stdout, "states 8 end") == end_as_columns
 
 
 def test_invalid_goal_prints_the_status_and_field(binary, service):

@@ -867,6 +867,49 @@ def test_failing_batch_fails_only_its_own_requests() -> None:
 
 
 @pytest.mark.timeout(30)
+def test_answered_counts_every_result_once_with_its_queue_and_compute_times() -> None:
+    bounds = (1e-4, 1e-3, 1e-2, 0.1)
+
+    def histogram_of(seconds: list[float]) -> list[int]:
+        # counted in the first bound >= the value, the last bucket beyond them all
+        return np.bincount(np.searchsorted(bounds, seconds, side="left"),
+                           minlength=len(bounds) + 1).tolist()
+
+    async def scenario() -> None:
+        device = SpiralDevice(fail_with=ValueError)
+        batcher = Batcher(device, BatcherConfig(max_batch_rows=16, max_delay_s=0.02),
+                          latency_bounds=bounds)
+        fresh = batcher.answered()
+        assert (fresh.requests, fresh.rows, fresh.queue.counts, fresh.compute.sum) == (
+            0, 0, [0] * 5, 0.0)
+        await batcher.start()
+        try:
+            # one-row requests, a 3-row one and a 40-row one split over several batches; a
+            # failing batch and a refused submit, which are not answers
+            good = [goals_of(1) for _ in range(5)] + [goals_of(3), goals_of(40)]
+            outcomes = await asyncio.gather(*(batcher.submit(g, "k") for g in good),
+                                            batcher.submit(goals_of(2, negative=True), "bad"),
+                                            return_exceptions=True)
+            with pytest.raises(InvalidRequest):
+                await batcher.submit(np.zeros((0, 5), np.float32), "k")
+            results = outcomes[:-1]
+            assert isinstance(outcomes[-1], RuntimeError)
+            answered = batcher.answered()
+        finally:
+            await batcher.stop(grace_s=2.0)
+        assert answered.requests == len(good) and answered.rows == sum(map(len, good))
+        queue_s = [r.queue_s for r in results]
+        compute_s = [r.compute_s for r in results]
+        assert answered.queue.counts == histogram_of(queue_s)
+        assert answered.compute.counts == histogram_of(compute_s)
+        assert answered.queue.sum == pytest.approx(sum(queue_s))
+        assert answered.compute.sum == pytest.approx(sum(compute_s))
+        assert max(device.batch_sizes()) == 16 < len(good[-1])  # the 40-row request was split
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.timeout(30)
 def test_trajgen_errors_from_run_batch_pass_through() -> None:
     async def scenario() -> None:
         device = SpiralDevice(fail_with=InvalidRequest)

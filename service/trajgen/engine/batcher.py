@@ -15,6 +15,7 @@ compiled module was built from another version of it, or TRAJGEN_PURE_PYTHON=1 a
 from __future__ import annotations
 
 import asyncio
+import bisect
 import collections
 import dataclasses
 import enum
@@ -24,7 +25,7 @@ import math
 import numbers
 import threading
 import time
-from collections.abc import Callable, Hashable, Mapping
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from queue import SimpleQueue
 from typing import Any, NamedTuple
 
@@ -200,6 +201,46 @@ class BatcherStats(NamedTuple):
     failed_batches: int
     alive: bool
     estimated_row_time_s: float | None
+
+
+class LatencyHistogram:
+    """Seconds counted into fixed buckets by the event loop, without a lock.
+
+    Compiled with the batcher, which observes every request it answers: an observation costs the
+    loop no interpreted call (`metrics.RequestTally` exports them). A reader on another thread
+    copies `counts`.
+
+    Attributes:
+      bounds: `(B,)` increasing upper bounds; a value v is counted in the first bound >= v.
+      counts: `(B + 1,)` non-cumulative counts, the last one beyond every bound (+Inf).
+      sum: sum of the observations.
+    """
+
+    def __init__(self, bounds: Sequence[float]) -> None:
+        self.bounds: tuple[float, ...] = tuple(bounds)
+        self.counts: list[int] = [0] * (len(self.bounds) + 1)
+        self.sum = 0.0
+
+    def observe(self, value: float, count: int = 1) -> None:
+        """Count `value`, `count` times."""
+        self.counts[bisect.bisect_left(self.bounds, value)] += count
+        self.sum += value * count
+
+
+class Answered(NamedTuple):
+    """The requests a batcher answered with a result (not an error) since it was made.
+
+    Attributes:
+      requests: how many.
+      rows: their goal rows.
+      queue: their queue_s (Result.queue_s), live: it goes on counting.
+      compute: their compute_s (Result.compute_s), live.
+    """
+
+    requests: int
+    rows: int
+    queue: LatencyHistogram
+    compute: LatencyHistogram
 
 
 class _State(enum.Enum):
@@ -458,10 +499,13 @@ class Batcher:
         None: each Result.values is built as an instance of it, when run_batch's names are its
         leading fields, so that a caller who wants one (the engine: `Plan`) does not build a
         second object per request from the tuple (Result.values stays a plain tuple otherwise).
+      latency_bounds: the buckets (seconds) of the queue and compute histograms of the requests
+        it answers (`answered`); none: only their counts and sums.
     """
 
     def __init__(self, run_batch: RunBatch, config: BatcherConfig = BatcherConfig(), *,
-                 can_inline: CanInline | None = None, values_type: Any = None) -> None:
+                 can_inline: CanInline | None = None, values_type: Any = None,
+                 latency_bounds: Sequence[float] = ()) -> None:
         if not callable(run_batch):
             raise TypeError("run_batch must be callable")
         if can_inline is not None and not callable(can_inline):
@@ -512,6 +556,10 @@ class Batcher:
         self._expired = 0
         self._cancelled = 0
         self._failed_batches = 0
+        self._answered = 0
+        self._answered_rows = 0
+        self._queue_latency = LatencyHistogram(latency_bounds)
+        self._compute_latency = LatencyHistogram(latency_bounds)
         # Deadlines of the requests awaited on the event loop (see _watch_deadline).
         self._deadlines: list[list[Any]] = []  # [deadline, seq, request or None]
         self._waiters = 0
@@ -958,6 +1006,7 @@ class Batcher:
             names, values = ran.names, ran.values
             segments = batch.segments
             values_type = _values_type_for(names, self._values_type)
+            answered = answered_rows = 0  # requests settled in one piece here, and their rows
             # Views of the copy. When every segment is one row (small requests), each array's
             # row views are cut at once, in C (and made values_type at once, also in C: its
             # missing fields from one endless iterator of None): cheaper for the loop than
@@ -985,9 +1034,12 @@ class Batcher:
                         piece = _typed(piece, values_type)
                 if rows == request.rows:  # in one piece
                     request.outcome = _Outcome.DONE  # _retire's work: nothing is queued
-                    request.future.set_result(Result(names, piece,
-                                                     ran.started - request.submitted_at,
-                                                     compute_s, batch.rows))
+                    queue_s = ran.started - request.submitted_at
+                    request.future.set_result(Result(names, piece, queue_s, compute_s,
+                                                     batch.rows))
+                    self._queue_latency.observe(queue_s)
+                    answered += 1
+                    answered_rows += rows
                     continue
                 if request.queue_s is None:
                     request.queue_s = ran.started - request.submitted_at
@@ -1000,6 +1052,10 @@ class Batcher:
                 request.rows_done += rows
                 if request.rows_done == request.rows and self._retire(request, _Outcome.DONE):
                     self._settle_split(request)
+            if answered:  # their compute_s is the batch's: observed once, `answered` times
+                self._answered += answered
+                self._answered_rows += answered_rows
+                self._compute_latency.observe(compute_s, answered)
         if self._state is _State.DRAINING and not self._queued_rows and not in_flight:
             assert self._drained is not None
             self._drained.set()
@@ -1014,6 +1070,10 @@ class Batcher:
             request.future.set_exception(failure)
         else:
             request.future.set_result(result)
+            self._answered += 1
+            self._answered_rows += request.rows
+            self._queue_latency.observe(result.queue_s)
+            self._compute_latency.observe(result.compute_s)
         request.pieces = None
 
     # ---------------------------------------------------------------- device thread
@@ -1053,6 +1113,11 @@ class Batcher:
                 self._post(self._exited.set)
 
     # ---------------------------------------------------------------- stats
+
+    def answered(self) -> Answered:
+        """The requests answered with a result so far, with live histograms of their times."""
+        return Answered(self._answered, self._answered_rows, self._queue_latency,
+                        self._compute_latency)
 
     @property
     def queued_rows(self) -> int:

@@ -15,7 +15,7 @@ from trajgen.core.solver import as_goal_array
 from trajgen.engine.affinity import PROCESS_CPUS, hold_one_cpu, pin_thread, release_cpu
 from trajgen.engine.batcher import Batcher, BatcherConfig, BatchOutput, Priority
 from trajgen.engine.controls import widen
-from trajgen.engine.metrics import OK, EngineMetrics
+from trajgen.engine.metrics import LATENCY_BUCKETS_S, OK, EngineMetrics
 from trajgen.engine.optimize import CostSpec, OptimizeResult, optimize_goals
 from trajgen.engine.planner import Plan, Planner, Variant
 from trajgen.errors import DeadlineExceeded, InvalidRequest, NotReady, TrajgenError
@@ -55,7 +55,8 @@ class Engine:
         self.metrics = metrics or EngineMetrics()
         # Inline batches (config.inline_max_rows) only where compiled: never a compile on the loop.
         self.batcher = Batcher(self._run_batch, config, can_inline=planner.is_warm,
-                               values_type=Plan)
+                               values_type=Plan, latency_bounds=LATENCY_BUCKETS_S)
+        self.metrics.requests.attach(self.batcher.answered)  # the batcher counts its answers
         self.metrics.queue_rows.set_function(lambda: self.batcher.queued_rows)
         self._tally = self.metrics.requests
         # New variants compile here, one at a time, never on the batcher's device thread.
@@ -187,7 +188,6 @@ class Engine:
         except TrajgenError as exc:
             self._tally.count(type(exc).__name__)
             raise
-        self._tally.answered(len(rows), result.queue_s, result.compute_s)
         values = result.values  # a Plan already where run_bucket's names lead Plan's fields
         plan = values if type(values) is Plan else Plan.of(result.names, values)
         # Timing(...) without its Python-level __new__, which costs about as much again

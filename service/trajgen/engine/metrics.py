@@ -1,17 +1,18 @@
-"""The engine's Prometheus metrics: per-request tallies kept on the event loop, the rest as
-prometheus_client metrics, all in one registry per engine."""
+"""The engine's Prometheus metrics: per-request tallies kept on the event loop (most by the
+batcher), the rest as prometheus_client metrics, all in one registry per engine."""
 
 from __future__ import annotations
 
 import math
-from bisect import bisect_left
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.core import CounterMetricFamily, HistogramMetricFamily
 from prometheus_client.registry import Collector
 from prometheus_client.utils import floatToGoString
+
+from trajgen.engine.batcher import Answered, LatencyHistogram
 
 # Histogram buckets from 50 microseconds to 5 seconds: planning work is sub-millisecond per row.
 LATENCY_BUCKETS_S = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25,
@@ -23,59 +24,36 @@ DEVICE_MEMORY_KINDS = {"bytes_in_use": "in_use", "peak_bytes_in_use": "peak",
 OK = "ok"  # trajgen_requests{outcome} of an answered request; errors are their class names
 
 
-class LoopHistogram:
-    """Observations counted into fixed buckets, by one thread, without a lock.
-
-    Attributes:
-      bounds: `(B,)` increasing upper bounds; a value v is counted in the first bound >= v.
-      counts: `(B + 1,)` non-cumulative counts, the last one beyond every bound (+Inf).
-      sum: sum of the observations.
-    """
-
-    __slots__ = ("bounds", "counts", "sum")
-
-    def __init__(self, bounds: Sequence[float]) -> None:
-        self.bounds = tuple(bounds)
-        self.counts = [0] * (len(self.bounds) + 1)
-        self.sum = 0.0
-
-    def observe(self, value: float) -> None:
-        self.counts[bisect_left(self.bounds, value)] += 1
-        self.sum += value
-
-    def family(self, name: str, documentation: str) -> HistogramMetricFamily:
-        """The exposition form: cumulative `le` buckets, +Inf last."""
-        counts, total = list(self.counts), 0  # a copy: the writer may go on meanwhile
-        buckets = []
-        for bound, count in zip((*map(floatToGoString, self.bounds), "+Inf"), counts):
-            total += count
-            buckets.append((bound, total))
-        return HistogramMetricFamily(name, documentation, buckets=buckets, sum_value=self.sum)
+def _histogram_family(name: str, documentation: str,
+                      histogram: LatencyHistogram) -> HistogramMetricFamily:
+    """The exposition form of a batcher histogram: cumulative `le` buckets, +Inf last."""
+    counts, total = list(histogram.counts), 0  # a copy: the writer may go on meanwhile
+    buckets = []
+    for bound, count in zip((*map(floatToGoString, histogram.bounds), "+Inf"), counts):
+        total += count
+        buckets.append((bound, total))
+    return HistogramMetricFamily(name, documentation, buckets=buckets, sum_value=histogram.sum)
 
 
 class RequestTally(Collector):
     """trajgen_requests{outcome}, trajgen_goals, trajgen_queue_seconds, trajgen_compute_seconds.
 
-    Written by the event-loop thread only (every Engine method that counts runs there), so the
-    updates take no lock; a scrape from another thread reads a snapshot that may lag by the
-    request being counted. prometheus_client's Counter and Histogram take a lock per update and
-    walk a histogram's buckets in Python: their four updates per answered request cost ~4 us,
-    about a sixth of a 1-goal request's event-loop time under load (docs/service.md, "GET /metrics").
+    Kept on the event loop without locks. The batcher counts the requests it answers as it
+    settles them, in compiled code (`Batcher.answered`, read through `attach`): done here, in
+    Python, the same updates cost a 1-goal request about 0.7 us of its 12.5 on docs/benchmarks.md's
+    VM, and prometheus_client's Counter and Histogram, which take a lock per update, about 4 us
+    (docs/service.md, "GET /metrics"). Errors and the VJP's and optimisation's answers are counted
+    here (`count`). A scrape from another thread reads a snapshot that may lag by a request.
     """
 
     def __init__(self) -> None:
-        self.ok = 0
+        self.ok = 0  # answered outside the batcher (VJP, optimisation)
         self.failures: dict[str, int] = {}  # outcome (an error class name) -> requests
-        self.goals = 0
-        self.queue = LoopHistogram(LATENCY_BUCKETS_S)
-        self.compute = LoopHistogram(LATENCY_BUCKETS_S)
+        self._answered: Callable[[], Answered] = lambda: _NOTHING_ANSWERED
 
-    def answered(self, goals: int, queue_s: float, compute_s: float) -> None:
-        """Count one request answered with `goals` goal rows, and where its time went."""
-        self.ok += 1
-        self.goals += goals
-        self.queue.observe(queue_s)
-        self.compute.observe(compute_s)
+    def attach(self, answered: Callable[[], Answered]) -> None:
+        """Read the batcher's answered requests from `answered` (e.g. `Batcher.answered`)."""
+        self._answered = answered
 
     def count(self, outcome: str) -> None:
         """Count one request that ended with `outcome` (OK, or an error class name)."""
@@ -86,17 +64,28 @@ class RequestTally(Collector):
 
     def outcomes(self) -> dict[str, int]:
         """outcome -> requests so far, OK included."""
-        return {OK: self.ok, **self.failures}
+        return self._outcomes(self._answered())
+
+    def _outcomes(self, answered: Answered) -> dict[str, int]:
+        return {OK: self.ok + answered.requests, **self.failures}
 
     def collect(self) -> Iterator[Any]:
+        answered = self._answered()  # one snapshot for every series of the scrape
         requests = CounterMetricFamily("trajgen_requests", "Planning requests by outcome",
                                        labels=["outcome"])
-        for outcome, count in self.outcomes().items():
+        for outcome, count in self._outcomes(answered).items():
             requests.add_metric([outcome], count)
         yield requests
-        yield CounterMetricFamily("trajgen_goals", "Goal rows planned", value=self.goals)
-        yield self.queue.family("trajgen_queue_seconds", "Time from admission to execution")
-        yield self.compute.family("trajgen_compute_seconds", "Device time of a request")
+        yield CounterMetricFamily("trajgen_goals", "Goal rows planned", value=answered.rows)
+        yield _histogram_family("trajgen_queue_seconds", "Time from admission to execution",
+                                answered.queue)
+        yield _histogram_family("trajgen_compute_seconds", "Device time of a request",
+                                answered.compute)
+
+
+# What a tally not attached to a batcher reports: nothing answered, empty histograms.
+_NOTHING_ANSWERED = Answered(0, 0, LatencyHistogram(LATENCY_BUCKETS_S),
+                             LatencyHistogram(LATENCY_BUCKETS_S))
 
 
 class EngineMetrics:
